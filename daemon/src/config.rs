@@ -82,6 +82,9 @@ pub struct StationConfig {
     pub command_refresh_s: f64,
     /// Delay from the operator's start to this station's first cycle (stagger).
     pub start_delay_s: f64,
+    /// After the CAN bus returns from a loss that interrupted cycling, the
+    /// next cycle starts after this long (instruments report in meanwhile).
+    pub bus_resume_s: f64,
     /// Shear rate at which the apparent viscosity is reported (511 s⁻¹: Fann 300 rpm).
     pub reference_shear_rate_1_s: f64,
     /// Above this `n` standard uncertainty the steps are too close to tell `n`.
@@ -142,6 +145,7 @@ impl Default for StationConfig {
             heartbeat_timeout_s: 3.5,
             command_refresh_s: 1.0,
             start_delay_s: 0.0,
+            bus_resume_s: 5.0,
             reference_shear_rate_1_s: 511.0,
             max_n_std: 0.05,
             laminar_reynolds_max: 2100.0,
@@ -222,6 +226,7 @@ impl StationConfig {
             ("tank_area_rel_std", self.tank_area_rel_std),
             ("return_margin_pa", self.return_margin_pa),
             ("start_delay_s", self.start_delay_s),
+            ("bus_resume_s", self.bus_resume_s),
             ("gas_line_setpoint_pa", self.gas_line_setpoint_pa),
             ("pressure_gain_rel_std", self.pressure_gain_rel_std),
             ("flow_gain_rel_std", self.flow_gain_rel_std),

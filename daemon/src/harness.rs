@@ -41,6 +41,8 @@ pub struct Harness {
     events: Vec<Event>,
     sent: Vec<(Duration, CanFrame)>,
     frames_on_bus: u64,
+    bus_down: bool,
+    frames_lost_to_outage: u64,
 }
 
 impl Harness {
@@ -64,6 +66,8 @@ impl Harness {
             events: Vec::new(),
             sent: Vec::new(),
             frames_on_bus: 0,
+            bus_down: false,
+            frames_lost_to_outage: 0,
         })
     }
 
@@ -98,6 +102,27 @@ impl Harness {
         self.frames_on_bus
     }
 
+    /// Take the bus away (`down == true`, as `ip link set vcan0 down` does) or
+    /// bring it back: while it is down no frame crosses in either direction,
+    /// and the stations are told, as the SocketCAN transport tells them.
+    pub fn set_bus_down(&mut self, down: bool) {
+        if self.bus_down == down {
+            return;
+        }
+        self.bus_down = down;
+        if down {
+            self.stations.handle_bus_lost(self.now, "down");
+        } else {
+            self.stations.handle_bus_restored(self.now);
+        }
+        self.pump();
+    }
+
+    /// Frames that could not cross while the bus was down.
+    pub fn frames_lost_to_outage(&self) -> u64 {
+        self.frames_lost_to_outage
+    }
+
     fn log_frame(&mut self, frame: CanFrame) {
         self.frames_on_bus += 1;
         if let Some(log) = &mut self.log {
@@ -112,6 +137,7 @@ impl Harness {
     fn pump(&mut self) {
         while let Some(out) = self.stations.poll_output() {
             match out {
+                Output::Transmit(_) if self.bus_down => self.frames_lost_to_outage += 1,
                 Output::Transmit(f) => {
                     self.log_frame(f);
                     self.sent.push((self.now, f));
@@ -134,6 +160,10 @@ impl Harness {
         self.now = t;
         self.plant.handle_timeout(t);
         while let Some(f) = self.plant.poll_transmit() {
+            if self.bus_down {
+                self.frames_lost_to_outage += 1;
+                continue;
+            }
             self.log_frame(f);
             self.stations.handle_frame(t, &f);
             self.pump();

@@ -21,7 +21,7 @@ use crate::helical_fit::{self, Channel, FitOptions, Point};
 use crate::record::{
     FaultRecord, Interlock, IntervalPoint, IntervalRecord, PhaseChange, PhaseName,
 };
-use crate::station::{transmit, OperatorCommand, Output, Watch};
+use crate::station::{transmit, BusLink, OperatorCommand, Output, Watch};
 use crate::steady::{Stats, SteadyWindow};
 use protocol::{Command, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
 use serde::{Deserialize, Serialize};
@@ -71,6 +71,9 @@ pub struct HelicalConfig {
     pub command_refresh_s: f64,
     /// Delay from the operator's start to the first interval.
     pub start_delay_s: f64,
+    /// After the CAN bus returns from a loss that interrupted an interval,
+    /// the next interval starts after this long.
+    pub bus_resume_s: f64,
     /// Density for the generalised Reynolds number.
     pub density_kg_m3: f64,
     /// Reference shear rate of the apparent viscosity.
@@ -101,6 +104,7 @@ impl Default for HelicalConfig {
             valve_travel_allowance_s: 8.0,
             command_refresh_s: 1.0,
             start_delay_s: 0.0,
+            bus_resume_s: 5.0,
             density_kg_m3: 1200.0,
             reference_shear_rate_1_s: 511.0,
             laminar_reynolds_max: 2100.0,
@@ -176,6 +180,9 @@ impl HelicalConfig {
         if !(self.start_delay_s.is_finite() && self.start_delay_s >= 0.0) {
             return Err(bad("start_delay_s", "must be 0 or more"));
         }
+        if !(self.bus_resume_s.is_finite() && self.bus_resume_s >= 0.0) {
+            return Err(bad("bus_resume_s", "must be 0 or more"));
+        }
         Ok(slot)
     }
 
@@ -244,6 +251,7 @@ pub struct HelicalStation {
     next_refresh: Duration,
     raised: Vec<String>,
     lost_frames: u64,
+    bus: BusLink,
     out: VecDeque<Output>,
 }
 
@@ -272,9 +280,17 @@ impl HelicalStation {
             next_refresh: now,
             raised: Vec::new(),
             lost_frames: 0,
+            bus: BusLink::default(),
             out: VecDeque::new(),
             cfg,
         };
+        st.start_nodes(now);
+        Ok(st)
+    }
+
+    /// NMT start to every node and valve 8's command again.
+    fn start_nodes(&mut self, now: Duration) {
+        let slot = self.slot;
         let msgs: Vec<Message> = Component::HELICAL
             .iter()
             .map(|&c| Message::Nmt {
@@ -282,9 +298,38 @@ impl HelicalStation {
                 target_node: Node::new(slot, c).id(),
             })
             .collect();
-        st.send(msgs);
-        st.refresh(now);
-        Ok(st)
+        self.send(msgs);
+        self.next_refresh = now;
+        self.refresh(now);
+    }
+
+    /// The bus went away (`state`: `down` or `bus_off`): trip (valve 8 fully
+    /// open, the interval abandoned) and judge no silence until it is back.
+    pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted);
+        if let Some((interlock, message)) = self.bus.lose(state, running) {
+            self.trip(now, interlock, message);
+        }
+    }
+
+    /// The bus is back: restart the nodes, command valve 8 again, count
+    /// liveness from `now`; resume after `bus_resume_s` if the loss
+    /// interrupted intervals and is the only latched fault.
+    pub fn handle_bus_restored(&mut self, now: Duration) {
+        let Some(resume) = self.bus.restore() else {
+            return;
+        };
+        for w in &mut self.watches {
+            *w = Watch::new(now);
+        }
+        self.opening_cmd_since = now;
+        self.valve_alarmed = false;
+        self.start_nodes(now);
+        if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
+            self.raised.clear();
+            let at = now + Duration::from_secs_f64(self.cfg.bus_resume_s);
+            self.transition(now, Phase::Idle { start_at: Some(at) });
+        }
     }
 
     /// The configuration.
@@ -341,6 +386,9 @@ impl HelicalStation {
     /// The earliest time [`HelicalStation::handle_timeout`] has work.
     pub fn poll_timeout(&self) -> Option<Duration> {
         let mut t = self.next_refresh;
+        if self.bus.is_lost() {
+            return Some(t);
+        }
         let data = Duration::from_secs_f64(self.cfg.data_timeout_s);
         let hb = Duration::from_secs_f64(self.cfg.heartbeat_timeout_s);
         for w in &self.watches {
@@ -426,6 +474,9 @@ impl HelicalStation {
     /// Timers: refresh, silent instruments, valve allowance, step and interval timeouts.
     pub fn handle_timeout(&mut self, now: Duration) {
         self.refresh(now);
+        if self.bus.is_lost() {
+            return;
+        }
         let data = Duration::from_secs_f64(self.cfg.data_timeout_s);
         let hb = Duration::from_secs_f64(self.cfg.heartbeat_timeout_s);
         for (i, &c) in REQUIRED.iter().enumerate() {

@@ -56,6 +56,20 @@ impl AnyStation {
         }
     }
 
+    fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        match self {
+            AnyStation::Marsh(s) => s.handle_bus_lost(now, state),
+            AnyStation::Helical(s) => s.handle_bus_lost(now, state),
+        }
+    }
+
+    fn handle_bus_restored(&mut self, now: Duration) {
+        match self {
+            AnyStation::Marsh(s) => s.handle_bus_restored(now),
+            AnyStation::Helical(s) => s.handle_bus_restored(now),
+        }
+    }
+
     fn handle_timeout(&mut self, now: Duration) {
         match self {
             AnyStation::Marsh(s) => s.handle_timeout(now),
@@ -153,6 +167,20 @@ impl StationSet {
     pub fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
         for s in &mut self.stations {
             s.handle_command(now, cmd);
+        }
+    }
+
+    /// The bus went away (`down`, `bus_off`): every station to its safe state.
+    pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        for s in &mut self.stations {
+            s.handle_bus_lost(now, state);
+        }
+    }
+
+    /// The bus is back.
+    pub fn handle_bus_restored(&mut self, now: Duration) {
+        for s in &mut self.stations {
+            s.handle_bus_restored(now);
         }
     }
 

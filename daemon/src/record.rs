@@ -195,6 +195,13 @@ pub enum Interlock {
         /// Pressure read.
         pressure_pa: f64,
     },
+    /// The CAN bus went away (interface down, controller bus-off): the station
+    /// cannot reach its instruments. The rig's actuator nodes fall back to
+    /// their de-energised, safe state when the station's commands stop.
+    BusLost {
+        /// `down` or `bus_off`.
+        state: &'static str,
+    },
     /// A phase took longer than its timeout.
     PhaseTimeout {
         /// The phase.

@@ -54,6 +54,9 @@ pub struct RigSnapshot {
     pub line_pressure_pa: f64,
     /// Gauge 8 true pressure.
     pub p8_pa: f64,
+    /// The actuator nodes' command watchdog has tripped (no command for
+    /// `command_watchdog_s`): the rig sits in its de-energised safe state.
+    pub fail_safe: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -98,6 +101,10 @@ struct Rig {
     instruments: Vec<Instrument>,
     /// A helical-channel rig in this slot instead of the Marsh physics.
     helical: Option<Box<HelicalRig>>,
+    /// When the station last commanded this rig.
+    last_command: Duration,
+    /// The command watchdog has put the actuators in their safe state.
+    fail_safe: bool,
 }
 
 /// The simulated plant: one rig per station slot on one main line and bus.
@@ -199,6 +206,8 @@ impl Plant {
                         .helical
                         .clone()
                         .map(|hx| Box::new(HelicalRig::new(hx, &scene.fluid))),
+                    last_command: Duration::ZERO,
+                    fail_safe: false,
                     spec,
                 }
             })
@@ -246,6 +255,7 @@ impl Plant {
             return_flow_m3_s: r.return_flow_m3_s,
             line_pressure_pa: self.line_pressure_pa,
             p8_pa: r.p8_pa,
+            fail_safe: r.in_fail_safe(),
         })
     }
 
@@ -276,6 +286,8 @@ impl Plant {
                 if rig.instrument(node.component).state != NmtState::Operational {
                     return;
                 }
+                rig.last_command = now;
+                rig.fail_safe = false;
                 match command {
                     Command::Valve(c) => {
                         if let Some(v) = rig
@@ -360,6 +372,7 @@ impl Plant {
         }
         self.line_pressure_pa = line;
         for rig in &mut self.rigs {
+            rig.watchdog(t);
             let faults: Vec<FaultKind> = self.faults.active(t, rig.slot).collect();
             rig.step(line, &faults);
         }
@@ -500,6 +513,29 @@ impl Rig {
 
     fn level_m(&self) -> f64 {
         (self.liquid_m3 + self.bubbles_m3) / self.spec.tank_area_m2
+    }
+
+    /// The actuator nodes' communication watchdog (see
+    /// [`RigSpec::command_watchdog_s`]).
+    fn watchdog(&mut self, t: Duration) {
+        let limit = self.spec.command_watchdog_s;
+        if self.fail_safe || limit <= 0.0 || t.saturating_sub(self.last_command).as_secs_f64() < limit {
+            return;
+        }
+        self.fail_safe = true;
+        for v in &mut self.valves {
+            v.open_target = v.component == Component::DeflationValve16;
+        }
+        self.compressor_on = false;
+        self.cv7_setpoint_pa = 0.0;
+        if let Some(hx) = &mut self.helical {
+            hx.set_opening(100.0);
+        }
+    }
+
+    /// Whether the command watchdog holds the actuators in their safe state.
+    fn in_fail_safe(&self) -> bool {
+        self.fail_safe
     }
 
     fn step(&mut self, line_pa: f64, faults: &[FaultKind]) {

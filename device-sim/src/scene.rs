@@ -145,6 +145,12 @@ pub struct RigSpec {
     pub deflation_valve_travel_s: f64,
     /// Atmospheric pressure (absolute).
     pub atmospheric_pa: f64,
+    /// The actuator nodes' communication watchdog: with no command from the
+    /// station for this long (the station refreshes every second), valves
+    /// 6, 10, 13 and 21 close, 16 opens, compressor 12 stops and control valve
+    /// 7 goes to zero (helical: valve 8 fully open) — the de-energised, safe
+    /// state of a rig whose bus is gone. 0 turns it off.
+    pub command_watchdog_s: f64,
 }
 
 impl Default for RigSpec {
@@ -166,6 +172,7 @@ impl Default for RigSpec {
             valve_travel_s: 1.0,
             deflation_valve_travel_s: 0.5,
             atmospheric_pa: 101_325.0,
+            command_watchdog_s: 3.0,
         }
     }
 }

@@ -46,8 +46,11 @@ fn run(p: &mut Plant, t_s: f64) -> Vec<CanFrame> {
     out
 }
 
+/// Oil without noise or calibration errors, and without the command watchdog:
+/// these tests command once and watch the physics, with no station refreshing.
 fn quiet_oil() -> Scene {
     let mut s = Scene::load("oil").unwrap();
+    s.rig.command_watchdog_s = 0.0;
     for p in s.instruments.values_mut() {
         p.noise_std = 0.0;
         p.noise_rel = 0.0;
@@ -200,4 +203,29 @@ fn scene_errors_are_clear() {
     for (name, _) in rheo_device_sim::scene::BUILTIN {
         Scene::load(name).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
+}
+
+#[test]
+fn without_commands_the_actuator_nodes_fall_back_to_safe() {
+    let mut scene = quiet_oil();
+    scene.rig.command_watchdog_s = 3.0;
+    let mut p = Plant::new(&scene, &[slot0()]);
+    valve(&mut p, Component::ValveEv6, true);
+    valve(&mut p, Component::ValveEv10, true);
+    valve(&mut p, Component::DeflationValve16, false);
+    run(&mut p, 2.5);
+    let s = p.snapshot(slot0()).unwrap();
+    assert!(!s.fail_safe);
+    assert_eq!(s.valve_opening[0], (Component::ValveEv6, 1.0));
+    run(&mut p, 4.5);
+    let s = p.snapshot(slot0()).unwrap();
+    assert!(s.fail_safe, "no command for 4.5 s");
+    for (c, opening) in s.valve_opening {
+        let want = if c == Component::DeflationValve16 { 1.0 } else { 0.0 };
+        assert_eq!(opening, want, "{c}");
+    }
+    // A command brings the node back under the station's control.
+    valve(&mut p, Component::ValveEv6, true);
+    run(&mut p, 4.6);
+    assert!(!p.snapshot(slot0()).unwrap().fail_safe);
 }

@@ -232,6 +232,15 @@ impl Actuators {
         }
     }
 
+    /// Count every actuator's travel allowance afresh from `now` (after the bus
+    /// returns: no report could arrive while it was gone).
+    pub fn restart_allowance(&mut self, now: Duration) {
+        for a in &mut self.items {
+            a.since = now;
+            a.alarmed = false;
+        }
+    }
+
     /// Every command again (start-up and periodic refresh).
     pub fn all_commands(&self, out: &mut Vec<Message>) {
         out.extend(self.items.iter().map(|a| self.command(a)));
@@ -280,6 +289,11 @@ impl Actuators {
             self.all_commands(out);
             self.next_refresh = now + self.refresh;
         }
+    }
+
+    /// When the next command refresh is due.
+    pub fn next_refresh(&self) -> Duration {
+        self.next_refresh
     }
 
     /// Earliest time something here needs attention.

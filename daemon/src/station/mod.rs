@@ -35,6 +35,7 @@
 //! station stays Faulted until the operator starts it again.
 
 mod actuators;
+mod bus;
 mod watch;
 
 pub use actuators::{Pattern, Report, SWITCHED};
@@ -49,6 +50,7 @@ use actuators::Actuators;
 use protocol::{CanFrame, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
 use std::collections::VecDeque;
 use std::time::Duration;
+pub(crate) use bus::BusLink;
 pub(crate) use watch::Watch;
 
 /// Operator commands.
@@ -243,6 +245,7 @@ pub struct Station {
     stop_requested: bool,
     lost_frames: u64,
     lost_at_fill_start: u64,
+    bus: BusLink,
     out: VecDeque<Output>,
 }
 
@@ -286,9 +289,17 @@ impl Station {
             stop_requested: false,
             lost_frames: 0,
             lost_at_fill_start: 0,
+            bus: BusLink::default(),
             out: VecDeque::new(),
             cfg,
         };
+        st.start_nodes(now);
+        Ok(st)
+    }
+
+    /// NMT start to every node and every command again.
+    fn start_nodes(&mut self, now: Duration) {
+        let slot = self.slot;
         let mut msgs: Vec<Message> = Component::MARSH
             .iter()
             .map(|&c| Message::Nmt {
@@ -296,9 +307,50 @@ impl Station {
                 target_node: Node::new(slot, c).id(),
             })
             .collect();
-        st.actuators.refresh_due(now, &mut msgs);
-        st.send(msgs);
-        Ok(st)
+        self.actuators.all_commands(&mut msgs);
+        self.actuators.refresh_due(now, &mut Vec::new());
+        self.send(msgs);
+    }
+
+    /// The bus went away (`state`: `down` or `bus_off`, from the transport):
+    /// trip to the safe state, and judge no silent instrument or unconfirmed
+    /// actuator until it is back. The safe commands are queued as always; the
+    /// shell cannot deliver them, so the rig's nodes must fall back on their
+    /// own (they do when the station's command refresh stops).
+    pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        let running = !matches!(
+            self.phase,
+            Phase::Idle { start_at: None } | Phase::Faulted
+        ) && !self.stop_requested;
+        if let Some((interlock, message)) = self.bus.lose(state, running) {
+            self.trip(now, interlock, message);
+        }
+    }
+
+    /// The bus is back: restart every node, send every command again, count
+    /// liveness and travel allowances from `now`. If the station was cycling
+    /// and the bus loss is its only latched fault, it starts again after
+    /// `bus_resume_s` with a clean cycle; otherwise it stays as it is.
+    pub fn handle_bus_restored(&mut self, now: Duration) {
+        let Some(resume) = self.bus.restore() else {
+            return;
+        };
+        for w in &mut self.watches {
+            *w = Watch::new(now);
+        }
+        self.actuators.restart_allowance(now);
+        self.start_nodes(now);
+        if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
+            self.raised.clear();
+            let start_at = now + Duration::from_secs_f64(self.cfg.bus_resume_s);
+            self.transition(
+                now,
+                Phase::Idle {
+                    start_at: Some(start_at),
+                },
+                Pattern::SAFE,
+            );
+        }
     }
 
     /// The configuration.
@@ -337,7 +389,12 @@ impl Station {
 
     /// The earliest time [`Station::handle_timeout`] has work to do.
     pub fn poll_timeout(&self) -> Option<Duration> {
-        let mut t = self.actuators.deadline();
+        let bus_lost = self.bus.is_lost();
+        let mut t = if bus_lost {
+            self.actuators.next_refresh()
+        } else {
+            self.actuators.deadline()
+        };
         let phase_timeout = |s: f64| self.phase_since + Duration::from_secs_f64(s);
         match &self.phase {
             Phase::Idle { start_at } => {
@@ -361,7 +418,7 @@ impl Station {
         let data = Duration::from_secs_f64(self.cfg.data_timeout_s);
         let hb = Duration::from_secs_f64(self.cfg.heartbeat_timeout_s);
         for (i, w) in self.watches.iter().enumerate() {
-            if !self.required(REQUIRED[i]) {
+            if !self.required(REQUIRED[i]) || bus_lost {
                 continue;
             }
             if let Some(d) = w.deadline(data, hb) {
@@ -414,11 +471,14 @@ impl Station {
         let mut msgs = Vec::new();
         self.actuators.refresh_due(now, &mut msgs);
         self.send(msgs);
-        self.check_actuators(now);
+        let bus_lost = self.bus.is_lost();
+        if !bus_lost {
+            self.check_actuators(now);
+        }
         let data = Duration::from_secs_f64(self.cfg.data_timeout_s);
         let hb = Duration::from_secs_f64(self.cfg.heartbeat_timeout_s);
         for (i, &c) in REQUIRED.iter().enumerate() {
-            if !self.required(c) {
+            if !self.required(c) || bus_lost {
                 continue;
             }
             for (interlock, message) in self.watches[i].silences(c, now, data, hb) {
