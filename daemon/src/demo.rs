@@ -130,8 +130,9 @@ pub struct DemoLine<'a, R, T> {
     /// The cycle or interval record.
     #[serde(flatten)]
     pub body: &'a R,
-    /// What the sim knows.
-    pub truth: T,
+    /// What the sim knows (none outside the demo).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<T>,
 }
 
 /// Write one JSON line and flush it, so a reader sees each record at once.
@@ -253,7 +254,7 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
                     let line = DemoLine {
                         record: "cycle",
                         body: &**r,
-                        truth: truth(&fluid, reference),
+                        truth: Some(truth(&fluid, reference)),
                     };
                     write_line(out, &line)?;
                     done += 1;
@@ -270,7 +271,7 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
                     let line = DemoLine {
                         record: "interval",
                         body: &**r,
-                        truth: helical_truth(&scene.fluid, reference),
+                        truth: Some(helical_truth(&scene.fluid, reference)),
                     };
                     write_line(out, &line)?;
                     done += 1;

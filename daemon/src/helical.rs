@@ -129,7 +129,8 @@ pub enum HelicalError {
 }
 
 impl HelicalConfig {
-    fn validate(&self) -> Result<StationSlot, HelicalError> {
+    /// Check the config; returns its slot.
+    pub fn validate(&self) -> Result<StationSlot, HelicalError> {
         let bad = |field: &'static str, reason: &str| HelicalError::Config {
             field,
             reason: reason.into(),

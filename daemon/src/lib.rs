@@ -20,6 +20,7 @@ pub mod helical_fit;
 pub mod multi;
 pub mod record;
 pub mod rheology;
+pub mod run;
 pub mod station;
 pub mod steady;
 

@@ -519,7 +519,10 @@ impl Rig {
     /// [`RigSpec::command_watchdog_s`]).
     fn watchdog(&mut self, t: Duration) {
         let limit = self.spec.command_watchdog_s;
-        if self.fail_safe || limit <= 0.0 || t.saturating_sub(self.last_command).as_secs_f64() < limit {
+        if self.fail_safe
+            || limit <= 0.0
+            || t.saturating_sub(self.last_command).as_secs_f64() < limit
+        {
             return;
         }
         self.fail_safe = true;

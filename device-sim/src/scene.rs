@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// The built-in scenes: (name, TOML text).
-pub const BUILTIN: [(&str, &str); 8] = [
+pub const BUILTIN: [(&str, &str); 10] = [
     ("helical-mud", include_str!("../scenes/helical-mud.toml")),
     ("helical-oil", include_str!("../scenes/helical-oil.toml")),
     ("water", include_str!("../scenes/water.toml")),
@@ -32,6 +32,11 @@ pub const BUILTIN: [(&str, &str); 8] = [
     (
         "mud-suspension",
         include_str!("../scenes/mud-suspension.toml"),
+    ),
+    ("quick-oil", include_str!("../scenes/quick-oil.toml")),
+    (
+        "quick-helical",
+        include_str!("../scenes/quick-helical.toml"),
     ),
 ];
 

@@ -221,7 +221,11 @@ fn without_commands_the_actuator_nodes_fall_back_to_safe() {
     let s = p.snapshot(slot0()).unwrap();
     assert!(s.fail_safe, "no command for 4.5 s");
     for (c, opening) in s.valve_opening {
-        let want = if c == Component::DeflationValve16 { 1.0 } else { 0.0 };
+        let want = if c == Component::DeflationValve16 {
+            1.0
+        } else {
+            0.0
+        };
         assert_eq!(opening, want, "{c}");
     }
     // A command brings the node back under the station's control.

@@ -99,6 +99,33 @@ pub fn messages() -> Vec<(u32, String, String, &'static Layout)> {
     out
 }
 
+/// The physical value of every signal of `frame`, by the DBC's message and
+/// signal names, for frames of slot 0 (the DBC's scope): raw × factor +
+/// offset, as a DBC tool computes it, with no range check. `None` for a frame
+/// the DBC does not describe or of the wrong length. This is the table the
+/// station's decoder ([`crate::Message`]) reads through; it exists so that
+/// recorded traffic can be checked against other DBC tools (cantools).
+pub fn decode_signals(frame: &crate::CanFrame) -> Option<(String, Vec<(&'static str, f64)>)> {
+    let crate::CanId::Standard(id) = frame.id() else {
+        return None;
+    };
+    if frame.is_remote() {
+        return None;
+    }
+    let all = messages();
+    let (_, name, _, layout) = all.iter().find(|m| m.0 == u32::from(id))?;
+    if frame.len() != usize::from(layout.dlc) {
+        return None;
+    }
+    let word = signal::word_of(frame.data());
+    let values = layout
+        .signals
+        .iter()
+        .map(|s| (s.name, s.raw(word) as f64 * s.factor + s.offset))
+        .collect();
+    Some((name.clone(), values))
+}
+
 /// The DBC text for slot 0.
 pub fn render() -> String {
     let mut s = String::new();

@@ -320,3 +320,40 @@ fn candump_log_round_trips() {
     assert_eq!(parse_log(&text).unwrap(), records);
     assert_eq!(format_log(&parse_log(&text).unwrap()), text);
 }
+
+#[test]
+fn dbc_signal_decoding_agrees_with_the_message_decoder() {
+    use rheo_protocol::{Component, Message, Node, Reading, StationSlot};
+    let node = Node::new(StationSlot::new(0).unwrap(), Component::Gauge8);
+    let msg = Message::Measurement {
+        node,
+        seq: 17,
+        reading: Reading::Pressure {
+            pressure_pa: 12_345.6,
+            sensor_fault: false,
+        },
+    };
+    let frame = msg.encode().unwrap();
+    let Ok(Message::Measurement {
+        reading: Reading::Pressure { pressure_pa, .. },
+        ..
+    }) = Message::try_from(&frame)
+    else {
+        panic!("decodes")
+    };
+    let (name, signals) = rheo_protocol::dbc::decode_signals(&frame).unwrap();
+    assert_eq!(name, "PG8_Pressure");
+    let get = |n: &str| signals.iter().find(|s| s.0 == n).unwrap().1;
+    assert_eq!(get("pressure"), pressure_pa);
+    assert_eq!(get("seq"), 17.0);
+    // Slot 1 is outside the DBC.
+    let other = Message::Measurement {
+        node: Node::new(StationSlot::new(1).unwrap(), Component::Gauge8),
+        seq: 0,
+        reading: Reading::Pressure {
+            pressure_pa: 1.0,
+            sensor_fault: false,
+        },
+    };
+    assert!(rheo_protocol::dbc::decode_signals(&other.encode().unwrap()).is_none());
+}

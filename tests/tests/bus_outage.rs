@@ -11,9 +11,10 @@ use rheod::record::{Interlock, PhaseName};
 use std::time::Duration;
 
 fn run_to_phase(h: &mut Harness, phase: PhaseName, limit_s: u64) {
-    let ok = h.run_until_event(Duration::from_secs(limit_s), |e| {
-        matches!(e, Event::Phase(p) if p.to == phase)
-    });
+    let ok = h.run_until_event(
+        Duration::from_secs(limit_s),
+        |e| matches!(e, Event::Phase(p) if p.to == phase),
+    );
     assert!(ok, "never reached {phase:?}");
 }
 
@@ -43,7 +44,10 @@ fn bus_lost_mid_fill_goes_safe_then_cycles_cleanly_when_it_returns() {
     h.run_until(down_at + Duration::from_secs(10));
     assert_eq!(h.faults().len(), 1, "{:?}", h.faults());
     let snap = h.plant.snapshot(slot0()).unwrap();
-    assert!(snap.fail_safe, "actuator nodes fell back to their safe state");
+    assert!(
+        snap.fail_safe,
+        "actuator nodes fell back to their safe state"
+    );
     assert_safe(&h, None);
     assert_eq!(snap.fill_flow_m3_s, 0.0);
     assert!(h.frames_lost_to_outage() > 100);
@@ -94,7 +98,9 @@ fn helical_station_abandons_its_interval_and_resumes() {
     assert!(matches!(h.faults()[0].interlock, Interlock::BusLost { .. }));
     assert!(h.plant.snapshot(slot0()).unwrap().fail_safe);
     h.set_bus_down(false);
-    let ok = h.run_until_event(Duration::from_secs(400), |e| matches!(e, Event::Interval(_)));
+    let ok = h.run_until_event(Duration::from_secs(400), |e| {
+        matches!(e, Event::Interval(_))
+    });
     assert!(ok, "an interval after the bus returned");
     let iv = h.intervals()[0];
     assert!(iv.started_s >= 35.0, "{}", iv.started_s);

@@ -114,7 +114,9 @@ impl Filter {
     /// Whether `frame` passes this filter.
     pub fn matches(&self, frame: &CanFrame) -> bool {
         match frame.id() {
-            protocol::CanId::Standard(raw) => !frame.is_remote() && raw & self.mask == self.id & self.mask,
+            protocol::CanId::Standard(raw) => {
+                !frame.is_remote() && raw & self.mask == self.id & self.mask
+            }
             protocol::CanId::Extended(_) => false,
         }
     }
@@ -177,7 +179,8 @@ pub trait Transport {
     /// The next frame or state change.
     fn recv(&mut self) -> impl Future<Output = Result<BusEvent, TransportError>> + Send;
     /// Put `frame` on the bus.
-    fn send(&mut self, frame: &CanFrame) -> impl Future<Output = Result<(), TransportError>> + Send;
+    fn send(&mut self, frame: &CanFrame)
+        -> impl Future<Output = Result<(), TransportError>> + Send;
     /// Counters so far.
     fn stats(&self) -> TransportStats;
 }

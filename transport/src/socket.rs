@@ -392,6 +392,9 @@ mod tests {
             .unwrap();
         let _g = rt.enter();
         let e = SocketCan::open("rheo-no-such0", &[]).unwrap_err();
-        assert!(e.to_string().contains("no CAN interface rheo-no-such0"), "{e}");
+        assert!(
+            e.to_string().contains("no CAN interface rheo-no-such0"),
+            "{e}"
+        );
     }
 }

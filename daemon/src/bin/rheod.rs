@@ -1,11 +1,23 @@
-//! The `rheod` binary: `demo` and `analyze poiseuille`.
+//! The `rheod` binary: `run` (the stations on a CAN interface), `demo`,
+//! `decode`, `analyze` and `model`.
 
 use rheod::analyze;
 use rheod::demo::{self, DemoOptions};
+use rheod::run::{receive_filters, run_stations, RunConfig};
+use std::io::Write;
 use std::process::ExitCode;
+use transport::SocketCan;
 
 const USAGE: &str = "\
 usage:
+  rheod run [--config FILE]
+      Run the stations of FILE (default /etc/rheod/rheod.toml) on its CAN interface until
+      SIGINT or SIGTERM, which put every station in its safe state. One JSON line per
+      measurement, fault, phase change and bus state. deploy/rheod-sim.toml runs against
+      device-sim on vcan0.
+  rheod decode --input LOG
+      Decode a candump log (candump -l format) with the DBC's names: one JSON line per
+      frame of slot 0 with every signal's physical value.
   rheod demo --scene NAME|FILE [--cycles N] [--speed X] [--seed S] [--stations N] [--stagger SECONDS]
       Run a Marsh-funnel station against the simulated rig; one JSON line per finished cycle.
       --speed 0 runs as fast as possible, 1 in real time. Built-in scenes: water, oil,
@@ -79,6 +91,61 @@ impl Flags {
 
 fn run(args: &[String]) -> Result<(), String> {
     match args.first().map(String::as_str) {
+        Some("run") => {
+            let f = Flags::parse(&args[1..], &["--config"])?;
+            let path = f.get("--config").unwrap_or("/etc/rheod/rheod.toml");
+            let cfg = RunConfig::load(std::path::Path::new(path)).map_err(|e| e.to_string())?;
+            // The helical stations build their duct tables here, before the bus.
+            let set = cfg
+                .stations(std::time::Duration::ZERO)
+                .map_err(|e| e.to_string())?;
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| format!("tokio runtime: {e}"))?;
+            rt.block_on(async {
+                let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
+                    .map_err(|e| e.to_string())?;
+                tracing::info!(interface = %cfg.interface, "on the bus");
+                let stdout = std::io::stdout();
+                let summary =
+                    run_stations(set, bus, cfg.start, shutdown_signal(), &mut stdout.lock())
+                        .await
+                        .map_err(|e| e.to_string())?;
+                eprintln!(
+                    "rheod: stopped in the safe state; {} records, {} faults; bus {:?}",
+                    summary.records, summary.faults, summary.bus
+                );
+                Ok(())
+            })
+        }
+        Some("decode") => {
+            let f = Flags::parse(&args[1..], &["--input"])?;
+            let path = f.get("--input").ok_or("decode needs --input LOG")?;
+            let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
+            let records =
+                protocol::candump::parse_log(&text).map_err(|e| format!("{path}: {e}"))?;
+            let stdout = std::io::stdout();
+            let mut out = std::io::BufWriter::new(stdout.lock());
+            for r in &records {
+                let Some((message, signals)) = protocol::dbc::decode_signals(&r.frame) else {
+                    continue;
+                };
+                let signals: serde_json::Map<String, serde_json::Value> = signals
+                    .into_iter()
+                    .map(|(k, v)| (k.to_string(), v.into()))
+                    .collect();
+                let line = serde_json::json!({
+                    "timestamp_s": r.timestamp.as_secs_f64(),
+                    "id": r.frame.id().raw(),
+                    "message": message,
+                    "signals": signals,
+                });
+                writeln!(out, "{line}").map_err(|e| e.to_string())?;
+            }
+            out.flush().map_err(|e| e.to_string())?;
+            Ok(())
+        }
         Some("demo") => {
             let f = Flags::parse(
                 &args[1..],
@@ -237,5 +304,21 @@ fn run(args: &[String]) -> Result<(), String> {
         }
         Some("-h" | "--help") | None => Err(USAGE.trim_end().to_string()),
         Some(other) => Err(format!("unknown command {other:?}\n{USAGE}")),
+    }
+}
+
+/// SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+        }
+        Err(_) => {
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }

@@ -22,7 +22,11 @@ impl BusLink {
     /// The bus went away (`state`: `down`, `bus_off`). Returns the interlock
     /// to trip on a new loss; `running` is whether the station was cycling
     /// (or about to), so that it resumes when the bus returns.
-    pub(crate) fn lose(&mut self, state: &'static str, running: bool) -> Option<(Interlock, String)> {
+    pub(crate) fn lose(
+        &mut self,
+        state: &'static str,
+        running: bool,
+    ) -> Option<(Interlock, String)> {
         if self.lost {
             return None;
         }

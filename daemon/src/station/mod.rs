@@ -47,10 +47,10 @@ use crate::record::{
 use crate::rheology::{self, DensityInputs, FlowCurveSetup, StepMeans, TubeGeometry};
 use crate::steady::{Stats, SteadyWindow};
 use actuators::Actuators;
+pub(crate) use bus::BusLink;
 use protocol::{CanFrame, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
 use std::collections::VecDeque;
 use std::time::Duration;
-pub(crate) use bus::BusLink;
 pub(crate) use watch::Watch;
 
 /// Operator commands.
@@ -318,10 +318,8 @@ impl Station {
     /// shell cannot deliver them, so the rig's nodes must fall back on their
     /// own (they do when the station's command refresh stops).
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
-        let running = !matches!(
-            self.phase,
-            Phase::Idle { start_at: None } | Phase::Faulted
-        ) && !self.stop_requested;
+        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
+            && !self.stop_requested;
         if let Some((interlock, message)) = self.bus.lose(state, running) {
             self.trip(now, interlock, message);
         }

@@ -1,0 +1,147 @@
+//! The tokio shells of `rheod run` and `device-sim run`, wired together over
+//! the in-process bus with tokio's clock paused (it jumps to the next timer
+//! when both sides are idle): the same loops the binaries run on SocketCAN,
+//! exercised on every host, with a bus outage injected mid-cycle.
+
+use device_sim::live::run_plant;
+use device_sim::{Plant, Scene};
+use protocol::StationSlot;
+use rheod::run::{receive_filters, run_stations, RunConfig};
+use serde_json::Value;
+use std::cell::RefCell;
+use std::io::Write;
+use std::path::Path;
+use std::rc::Rc;
+use std::time::Duration;
+use transport::{Filter, MemoryBus};
+
+/// Collects the shell's JSON lines.
+#[derive(Clone, Default)]
+struct Lines(Rc<RefCell<Vec<u8>>>);
+
+impl Write for Lines {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.borrow_mut().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Lines {
+    fn values(&self) -> Vec<Value> {
+        String::from_utf8_lossy(&self.0.borrow())
+            .lines()
+            .map(|l| serde_json::from_str(l).expect("every line is JSON"))
+            .collect()
+    }
+    fn count(&self, key: &str, value: &str) -> usize {
+        self.values().iter().filter(|v| v[key] == value).count()
+    }
+}
+
+fn marsh_only() -> RunConfig {
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/rheod-sim.toml");
+    let mut cfg = RunConfig::load(Path::new(p)).unwrap();
+    cfg.helical.clear();
+    cfg
+}
+
+async fn wait_for(lines: &Lines, limit_s: u64, mut pred: impl FnMut(&Lines) -> bool) -> bool {
+    for _ in 0..limit_s * 10 {
+        if pred(lines) {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    false
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
+    let cfg = marsh_only();
+    let set = cfg.stations(Duration::ZERO).unwrap();
+    let bus = MemoryBus::new();
+    let station_end = bus.endpoint(&receive_filters(&set));
+    let slot0 = StationSlot::new(0).unwrap();
+    let plant_end = bus.endpoint(&[Filter::slot(slot0), Filter::NMT]);
+    let plant = Plant::new(&Scene::load("quick-oil").unwrap(), &[slot0]);
+    let (stop_station, station_stopped) = tokio::sync::oneshot::channel::<()>();
+    let (stop_plant, plant_stopped) = tokio::sync::oneshot::channel::<()>();
+    let lines = Lines::default();
+    let mut out = lines.clone();
+
+    let station = run_stations(
+        set,
+        station_end,
+        true,
+        async {
+            let _ = station_stopped.await;
+        },
+        &mut out,
+    );
+    let plant = run_plant(
+        plant,
+        plant_end,
+        async {
+            let _ = plant_stopped.await;
+        },
+        || {},
+    );
+    let control = async {
+        assert!(
+            wait_for(&lines, 60, |l| l.count("record", "cycle") >= 1).await,
+            "first cycle"
+        );
+        // Into the next fill, then pull the bus for 5 s.
+        assert!(
+            wait_for(&lines, 30, |l| l
+                .values()
+                .iter()
+                .any(|v| v["event"] == "phase"
+                    && v["to"] == "fill"
+                    && v["cycle"] == 2))
+            .await
+        );
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        bus.set_up(false);
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        bus.set_up(true);
+        assert!(
+            wait_for(&lines, 90, |l| l.count("record", "cycle") >= 2).await,
+            "a cycle after the outage"
+        );
+        let _ = stop_station.send(());
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let _ = stop_plant.send(());
+    };
+    let (summary, plant_summary, ()) = tokio::join!(station, plant, control);
+    let summary = summary.unwrap();
+    let plant_summary = plant_summary.unwrap();
+
+    let values = lines.values();
+    let faults: Vec<&Value> = values.iter().filter(|v| v["event"] == "fault").collect();
+    assert_eq!(faults.len(), 1, "{faults:?}");
+    assert_eq!(faults[0]["interlock"], "bus_lost");
+    assert_eq!(faults[0]["phase"], "fill");
+    let bus_states: Vec<&Value> = values
+        .iter()
+        .filter(|v| v["event"] == "bus")
+        .map(|v| &v["state"])
+        .collect();
+    assert_eq!(bus_states, ["down", "up"]);
+    let cycles: Vec<&Value> = values.iter().filter(|v| v["record"] == "cycle").collect();
+    let last = cycles.last().unwrap();
+    assert_eq!(last["flags"], serde_json::json!([]), "{last}");
+    let mu = last["viscosity_pa_s"].as_f64().unwrap();
+    assert!((mu / 0.02 - 1.0).abs() < 0.02, "{mu}");
+    // Shutdown aborted to the safe state: the last phase change is to idle.
+    let last_phase = values.iter().rev().find(|v| v["event"] == "phase").unwrap();
+    assert_eq!(last_phase["to"], "idle");
+    assert!(
+        summary.bus.tx_failed > 0,
+        "commands refused while the bus was down"
+    );
+    assert!(plant_summary.unsent_while_down > 0);
+}
