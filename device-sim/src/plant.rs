@@ -526,6 +526,11 @@ impl Rig {
             return;
         }
         self.fail_safe = true;
+        tracing::warn!(
+            slot = self.slot.get(),
+            silent_s = limit,
+            "command watchdog: no command from the station, actuators to their safe state"
+        );
         for v in &mut self.valves {
             v.open_target = v.component == Component::DeflationValve16;
         }

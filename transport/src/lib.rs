@@ -173,7 +173,8 @@ pub struct TransportStats {
 /// One CAN bus as the shells see it.
 ///
 /// `recv` must be cancel-safe (it is used in `tokio::select!`): dropping its
-/// future loses no frame and no state change. `send` delivers the frame or
+/// future loses no frame and no state change, and a `recv` dropped again and
+/// again (a loop with a 20 ms timer beside it) still makes progress. `send` delivers the frame or
 /// returns an error saying why not; it never drops a frame silently.
 pub trait Transport {
     /// The next frame or state change.

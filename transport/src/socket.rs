@@ -18,8 +18,8 @@ use std::collections::VecDeque;
 use std::io;
 use std::time::Duration;
 
-/// `IFF_UP | IFF_RUNNING`: administratively up, with carrier.
-const IFF_UP_RUNNING: u32 = 0x1 | 0x40;
+/// `IFF_UP`: administratively up.
+const IFF_UP: u32 = 0x1;
 
 /// How hard [`SocketCan::send`] tries when the transmit queue is full.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,12 +91,16 @@ fn bus_gone(e: &io::Error) -> bool {
     )
 }
 
-/// Whether interface `ifname` is up and running, from sysfs. `None` when it
-/// does not exist.
+/// Whether interface `ifname` is up with carrier, from sysfs (`flags` has
+/// IFF_UP and `carrier` is not 0; a CAN controller in bus-off has no
+/// carrier). `None` when it does not exist.
 pub fn interface_is_up(ifname: &str) -> Option<bool> {
-    let flags = std::fs::read_to_string(format!("/sys/class/net/{ifname}/flags")).ok()?;
+    let dir = format!("/sys/class/net/{ifname}");
+    let flags = std::fs::read_to_string(format!("{dir}/flags")).ok()?;
     let flags = u32::from_str_radix(flags.trim().trim_start_matches("0x"), 16).ok()?;
-    Some(flags & IFF_UP_RUNNING == IFF_UP_RUNNING)
+    let carrier = std::fs::read_to_string(format!("{dir}/carrier"));
+    let no_carrier = carrier.is_ok_and(|c| c.trim() == "0");
+    Some(flags & IFF_UP == IFF_UP && !no_carrier)
 }
 
 /// A SocketCAN bus. See the module docs.
@@ -107,6 +111,10 @@ pub struct SocketCan {
     pending: VecDeque<BusEvent>,
     retry: RetryPolicy,
     poll_down: Duration,
+    /// When `recv` next looks at the downed interface. Kept here, not in the
+    /// future, so that a `recv` cancelled by a busier `select!` branch (the
+    /// sim's 20 ms steps) still gets to look.
+    next_look: tokio::time::Instant,
     stats: TransportStats,
 }
 
@@ -142,6 +150,7 @@ impl SocketCan {
             pending: VecDeque::new(),
             retry: RetryPolicy::default(),
             poll_down: Duration::from_millis(100),
+            next_look: tokio::time::Instant::now(),
             stats: TransportStats::default(),
         };
         if up {
@@ -185,6 +194,7 @@ impl SocketCan {
 
     fn go_down(&mut self, why: &io::Error) {
         if self.socket.take().is_some() {
+            self.next_look = tokio::time::Instant::now() + self.poll_down;
             tracing::warn!(interface = %self.ifname, error = %why, "CAN interface lost");
             self.stats.losses += 1;
             self.pending.push_back(BusEvent::State(BusState::Down));
@@ -247,7 +257,8 @@ impl Transport for SocketCan {
             }
             match &self.socket {
                 None => {
-                    tokio::time::sleep(self.poll_down).await;
+                    tokio::time::sleep_until(self.next_look).await;
+                    self.next_look = tokio::time::Instant::now() + self.poll_down;
                     if interface_is_up(&self.ifname) == Some(true) {
                         match self.open_socket() {
                             Ok(s) => {
@@ -382,6 +393,12 @@ mod tests {
             let s = to_socketcan(&f).unwrap();
             assert_eq!(from_socketcan(&s), Some(f));
         }
+    }
+
+    #[test]
+    fn loopback_reads_as_up_and_a_missing_interface_as_none() {
+        assert_eq!(interface_is_up("lo"), Some(true));
+        assert_eq!(interface_is_up("rheo-no-such0"), None);
     }
 
     #[test]

@@ -1,0 +1,537 @@
+//! End to end over a real SocketCAN interface: `rheod run`, `device-sim run`,
+//! `candump`, `canplayer` and `ip`, as separate processes on `vcan0`.
+//!
+//! These need a kernel with vcan and the interface up (and root, for the
+//! down/up test). CI boots a Debian kernel in qemu to get one
+//! (`deploy/vm/run-vcan-tests.sh`); on a host with vcan they run directly:
+//!
+//! ```sh
+//! sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 up
+//! cargo test -p rheo-integration-tests --test vcan -- --test-threads=1 --nocapture
+//! ```
+//!
+//! Every test prints whether it ran on a real interface. Without one it says
+//! `SKIPPED` and passes, unless `RHEO_REQUIRE_VCAN=1` (set in the VM), where
+//! a missing interface fails the test. Environment:
+//! `RHEO_VCAN` (interface, default vcan0), `RHEO_BIN_DIR` (where `rheod` and
+//! `device-sim` are; default next to this test binary), `RHEO_CONFIG` (default
+//! `deploy/rheod-sim.toml`), `RHEO_ARTEFACTS` (recordings are kept there).
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime};
+
+/// The vcan tests share one interface: one at a time.
+static BUS: Mutex<()> = Mutex::new(());
+
+fn iface() -> String {
+    std::env::var("RHEO_VCAN").unwrap_or_else(|_| "vcan0".into())
+}
+
+/// `Some(interface)` when the tests can run; `None` (after saying so) when
+/// they must be skipped. Panics when vcan is required and missing.
+fn vcan_or_skip(test: &str) -> Option<String> {
+    let ifname = iface();
+    let up = transport::interface_is_up(&ifname);
+    let required = std::env::var("RHEO_REQUIRE_VCAN").is_ok_and(|v| v == "1");
+    match up {
+        Some(true) => {
+            let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
+            println!(
+                "vcan: {test}: RUNNING on real SocketCAN interface {ifname} (kernel {})",
+                kernel.trim()
+            );
+            Some(ifname)
+        }
+        _ if required => panic!(
+            "vcan: {test}: RHEO_REQUIRE_VCAN=1 but {ifname} is {}",
+            if up.is_some() { "down" } else { "missing" }
+        ),
+        _ => {
+            println!(
+                "vcan: {test}: SKIPPED — no {ifname} on this host (CI runs it in a VM: deploy/vm/run-vcan-tests.sh)"
+            );
+            None
+        }
+    }
+}
+
+fn bin(name: &str) -> PathBuf {
+    if let Ok(dir) = std::env::var("RHEO_BIN_DIR") {
+        return Path::new(&dir).join(name);
+    }
+    // target/debug/deps/vcan-… → target/debug/NAME
+    let exe = std::env::current_exe().expect("test binary path");
+    exe.parent()
+        .and_then(Path::parent)
+        .map(|d| d.join(name))
+        .expect("target dir")
+}
+
+fn config_text() -> String {
+    let path = std::env::var("RHEO_CONFIG").unwrap_or_else(|_| {
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/rheod-sim.toml").into()
+    });
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+fn artefacts() -> PathBuf {
+    let dir = std::env::var("RHEO_ARTEFACTS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| std::env::temp_dir().join("rheo-vcan-artefacts"));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A config file with the shipped stations, or only the Marsh one.
+fn write_config(dir: &Path, name: &str, marsh_only: bool, ifname: &str) -> PathBuf {
+    let mut text = config_text();
+    if marsh_only {
+        text = text.split("[[helical]]").next().unwrap().to_string();
+    }
+    let text = text.replace(
+        "interface = \"vcan0\"",
+        &format!("interface = \"{ifname}\""),
+    );
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A child process whose stdout lines (and stderr) are collected.
+struct Proc {
+    name: String,
+    child: Child,
+    lines: Arc<Mutex<Vec<String>>>,
+    stderr: Arc<Mutex<String>>,
+}
+
+impl Proc {
+    fn spawn(name: &str, cmd: &mut Command) -> Proc {
+        let mut child = cmd
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        let lines = Arc::new(Mutex::new(Vec::new()));
+        let stderr = Arc::new(Mutex::new(String::new()));
+        let out = child.stdout.take().unwrap();
+        let l = lines.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                l.lock().unwrap().push(line);
+            }
+        });
+        let err = child.stderr.take().unwrap();
+        let e = stderr.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(err).lines().map_while(Result::ok) {
+                let mut s = e.lock().unwrap();
+                s.push_str(&line);
+                s.push('\n');
+            }
+        });
+        Proc {
+            name: name.into(),
+            child,
+            lines,
+            stderr,
+        }
+    }
+
+    fn json(&self) -> Vec<Value> {
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect()
+    }
+
+    /// Wait until a JSON line satisfies `pred`; returns it.
+    fn wait_for(&mut self, what: &str, limit: Duration, pred: impl Fn(&Value) -> bool) -> Value {
+        let t0 = Instant::now();
+        loop {
+            if let Some(v) = self.json().into_iter().find(|v| pred(v)) {
+                return v;
+            }
+            if let Ok(Some(status)) = self.child.try_wait() {
+                panic!(
+                    "{} exited ({status}) before {what}; stderr:\n{}",
+                    self.name,
+                    self.stderr.lock().unwrap()
+                );
+            }
+            if t0.elapsed() > limit {
+                panic!(
+                    "{}: no {what} after {limit:?}; last lines:\n{}\nstderr:\n{}",
+                    self.name,
+                    self.lines
+                        .lock()
+                        .unwrap()
+                        .iter()
+                        .rev()
+                        .take(8)
+                        .cloned()
+                        .collect::<Vec<_>>()
+                        .join("\n"),
+                    self.stderr.lock().unwrap()
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn signal(&self, sig: &str) {
+        let _ = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status();
+    }
+
+    /// SIGTERM (SIGINT for candump) and wait; returns the exit status.
+    fn stop(&mut self, sig: &str) -> std::process::ExitStatus {
+        self.signal(sig);
+        let t0 = Instant::now();
+        loop {
+            if let Ok(Some(s)) = self.child.try_wait() {
+                return s;
+            }
+            if t0.elapsed() > Duration::from_secs(20) {
+                let _ = self.child.kill();
+                panic!("{} did not stop on {sig}", self.name);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn device_sim(scene: &str, slot: u8, ifname: &str) -> Proc {
+    let mut p = Proc::spawn(
+        &format!("device-sim {scene}"),
+        Command::new(bin("device-sim")).args([
+            "run",
+            "--scene",
+            scene,
+            "--interface",
+            ifname,
+            "--slot",
+            &slot.to_string(),
+        ]),
+    );
+    p.wait_for("ready", Duration::from_secs(300), |v| v["event"] == "ready");
+    p
+}
+
+fn rheod(config: &Path) -> Proc {
+    let mut p = Proc::spawn(
+        "rheod",
+        Command::new(bin("rheod"))
+            .arg("run")
+            .arg("--config")
+            .arg(config),
+    );
+    p.wait_for("ready", Duration::from_secs(300), |v| v["event"] == "ready");
+    p
+}
+
+fn is_record(kind: &'static str) -> impl Fn(&Value) -> bool {
+    move |v| v["record"] == kind
+}
+
+/// Start candump -l in `dir`; returns it and the time it started.
+fn candump(dir: &Path, ifname: &str) -> Proc {
+    for e in std::fs::read_dir(dir).unwrap().flatten() {
+        if e.file_name().to_string_lossy().starts_with("candump-") {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    let p = Proc::spawn(
+        "candump",
+        Command::new("candump")
+            .args(["-l", ifname])
+            .current_dir(dir),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    p
+}
+
+fn candump_file(dir: &Path) -> PathBuf {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("candump-"))
+        })
+        .expect("candump -l wrote its log")
+}
+
+fn unix_s(t: SystemTime) -> f64 {
+    t.duration_since(SystemTime::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+}
+
+/// A Marsh cycle and a helical interval over vcan0, recorded by candump -l;
+/// the recording parses with our log reader and is kept for the replay and
+/// the cantools check. Then the canplayer replay of the plant's frames makes
+/// a fresh rheod measure the same.
+#[test]
+fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) = vcan_or_skip("full_cycle_and_interval_over_vcan_recorded_and_replayed")
+    else {
+        return;
+    };
+    let dir = artefacts();
+    let config = write_config(&dir, "rheod-sim.toml", false, &ifname);
+    let mut dump = candump(&dir, &ifname);
+    let _marsh_rig = device_sim("quick-oil", 0, &ifname);
+    let _helical_rig = device_sim("quick-helical", 1, &ifname);
+    let t0 = Instant::now();
+    let mut daemon = rheod(&config);
+    // The stations' clock starts at the ready line (seen within 50 ms).
+    let ready_at = unix_s(SystemTime::now());
+    let cycle = daemon.wait_for(
+        "a Marsh cycle record",
+        Duration::from_secs(240),
+        is_record("cycle"),
+    );
+    println!("vcan: full Marsh cycle over {ifname} in {:.1} s: viscosity {} Pa·s, density {} kg/m³, flags {}",
+        t0.elapsed().as_secs_f64(), cycle["viscosity_pa_s"], cycle["density_kg_m3"], cycle["flags"]);
+    let interval = daemon.wait_for(
+        "a helical interval record",
+        Duration::from_secs(240),
+        is_record("interval"),
+    );
+    println!(
+        "vcan: helical interval over {ifname} after {:.1} s: n = {}, M = {} Pa·sⁿ, model {}",
+        t0.elapsed().as_secs_f64(),
+        interval["flow_behaviour_n"],
+        interval["consistency_m_pa_sn"],
+        interval["model"]
+    );
+    let status = daemon.stop("-TERM");
+    assert!(status.success(), "rheod exits cleanly on SIGTERM: {status}");
+    let after: Vec<Value> = daemon.json();
+    let last_phase = after.iter().rev().find(|v| v["event"] == "phase").unwrap();
+    assert_eq!(last_phase["to"], "idle", "SIGTERM left the stations safe");
+    dump.stop("-INT");
+
+    let mu = cycle["viscosity_pa_s"].as_f64().unwrap();
+    assert!((mu / 0.02 - 1.0).abs() < 0.03, "viscosity {mu}");
+    let rho = cycle["density_kg_m3"].as_f64().unwrap();
+    assert!((rho / 870.0 - 1.0).abs() < 0.01, "density {rho}");
+    let n = interval["flow_behaviour_n"].as_f64().unwrap();
+    assert!((n - 0.5).abs() < 0.05, "n {n}");
+    assert!(
+        after.iter().all(|v| v["event"] != "fault"),
+        "no fault: {after:?}"
+    );
+
+    // candump -l's file, read by our log reader.
+    let log_path = candump_file(&dir);
+    let text = std::fs::read_to_string(&log_path).unwrap();
+    let records = protocol::candump::parse_log(&text).expect("our reader parses candump -l");
+    let decoded = records
+        .iter()
+        .filter(|r| protocol::Message::try_from(&r.frame).is_ok())
+        .count();
+    let commands = records
+        .iter()
+        .filter(|r| (r.frame.id().raw() & 0x780) == 0x200)
+        .count();
+    println!(
+        "vcan: candump -l recorded {} frames ({} decoded, {} station commands) in {}",
+        records.len(),
+        decoded,
+        commands,
+        log_path.display()
+    );
+    assert!(records.len() > 1000);
+    assert!(decoded as f64 > 0.99 * records.len() as f64);
+    assert!(commands > 10);
+    std::fs::copy(&log_path, dir.join("cycle.log")).unwrap();
+    std::fs::write(dir.join("cycle.record.json"), cycle.to_string()).unwrap();
+
+    // The plant's side of the marsh cycle, from rheod's start on, for canplayer.
+    let plant_only: Vec<&protocol::candump::LogRecord> = records
+        .iter()
+        .filter(|r| {
+            let id = r.frame.id().raw();
+            let node = id & 0x7F;
+            r.timestamp.as_secs_f64() >= ready_at && id & 0x780 != 0x200 && id != 0 && node < 32
+        })
+        .collect();
+    std::fs::write(
+        dir.join("replay.log"),
+        protocol::candump::format_log(plant_only.iter().copied()),
+    )
+    .unwrap();
+    replay_gives_the_same_measurement(&dir, &ifname, &cycle);
+    cantools_check(&dir);
+}
+
+fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value) {
+    let config = write_config(dir, "rheod-marsh.toml", true, ifname);
+    let mut daemon = rheod(&config);
+    let mut player = Proc::spawn(
+        "canplayer",
+        Command::new("canplayer")
+            .arg("-I")
+            .arg(dir.join("replay.log")),
+    );
+    let replayed = daemon.wait_for(
+        "a cycle from the replay",
+        Duration::from_secs(240),
+        is_record("cycle"),
+    );
+    daemon.stop("-TERM");
+    player.stop("-TERM");
+    std::fs::write(dir.join("replay.record.json"), replayed.to_string()).unwrap();
+    println!("vcan: canplayer replay record: {replayed}");
+    let field = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    for (k, sd) in [
+        ("viscosity_pa_s", "viscosity_std_pa_s"),
+        ("density_kg_m3", "density_std_kg_m3"),
+    ] {
+        let (a, b, s) = (field(original, k), field(&replayed, k), field(original, sd));
+        println!(
+            "vcan: canplayer replay: {k} original {a} replayed {b} (σ {s}, Δ {:.2} σ)",
+            (b - a) / s
+        );
+        assert!(
+            (b - a).abs() <= 0.5 * s,
+            "{k}: replay {b} against original {a} (σ {s})"
+        );
+    }
+    assert_eq!(
+        replayed["steps"].as_array().map(Vec::len),
+        original["steps"].as_array().map(Vec::len)
+    );
+}
+
+/// The cantools cross-check of the recording, here when Python and cantools
+/// are present (on the VM's host CI runs it after the VM, on the same file).
+fn cantools_check(dir: &Path) {
+    let ours = Command::new(bin("rheod"))
+        .args(["decode", "--input"])
+        .arg(dir.join("cycle.log"))
+        .output()
+        .expect("rheod decode");
+    assert!(
+        ours.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ours.stderr)
+    );
+    std::fs::write(dir.join("cycle.decoded.jsonl"), &ours.stdout).unwrap();
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/vcan/cantools_check.py");
+    let dbc = concat!(env!("CARGO_MANIFEST_DIR"), "/../protocol/rheo.dbc");
+    let has_cantools = Command::new("python3")
+        .args(["-c", "import cantools"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has_cantools || !Path::new(script).exists() {
+        println!("vcan: cantools check deferred to the host (no python3 with cantools here); inputs kept in {}", dir.display());
+        return;
+    }
+    let st = Command::new("python3")
+        .arg(script)
+        .args(["--dbc", dbc, "--log"])
+        .arg(dir.join("cycle.log"))
+        .arg("--ours")
+        .arg(dir.join("cycle.decoded.jsonl"))
+        .status()
+        .unwrap();
+    assert!(st.success(), "cantools disagrees with our decoder");
+}
+
+/// `ip link set vcan0 down` mid-fill: rheod says the bus is gone and trips
+/// to the safe state, device-sim's nodes fall back to safe on their own;
+/// `ip link set vcan0 up`: a clean next cycle, without restarting anything.
+#[test]
+fn interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly() {
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) =
+        vcan_or_skip("interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly")
+    else {
+        return;
+    };
+    let dir = artefacts();
+    let config = write_config(&dir, "rheod-marsh.toml", true, &ifname);
+    let rig = device_sim("quick-oil", 0, &ifname);
+    let mut daemon = rheod(&config);
+    daemon.wait_for("fill", Duration::from_secs(120), |v| {
+        v["event"] == "phase" && v["to"] == "fill"
+    });
+    std::thread::sleep(Duration::from_secs(2));
+    let ip = |state: &str| {
+        let st = Command::new("ip")
+            .args(["link", "set", &ifname, state])
+            .status()
+            .expect("ip");
+        assert!(st.success(), "ip link set {ifname} {state} (needs root)");
+    };
+    ip("down");
+    println!("vcan: ip link set {ifname} down mid-fill");
+    let fault = daemon.wait_for("the bus-lost fault", Duration::from_secs(30), |v| {
+        v["event"] == "fault"
+    });
+    assert_eq!(fault["interlock"], "bus_lost", "{fault}");
+    assert_eq!(fault["phase"], "fill");
+    daemon.wait_for("bus down", Duration::from_secs(5), |v| {
+        v["event"] == "bus" && v["state"] == "down"
+    });
+    // Longer than the nodes' 3 s command watchdog.
+    std::thread::sleep(Duration::from_secs(5));
+    let sim_err = rig.stderr.lock().unwrap().clone();
+    assert!(
+        sim_err.contains("command watchdog"),
+        "device-sim went safe by itself: {sim_err}"
+    );
+    ip("up");
+    println!("vcan: ip link set {ifname} up");
+    daemon.wait_for("bus up", Duration::from_secs(30), |v| {
+        v["event"] == "bus" && v["state"] == "up"
+    });
+    let cycle = daemon.wait_for(
+        "a cycle after the outage",
+        Duration::from_secs(240),
+        is_record("cycle"),
+    );
+    println!(
+        "vcan: clean cycle after the outage: viscosity {} Pa·s, flags {}",
+        cycle["viscosity_pa_s"], cycle["flags"]
+    );
+    assert_eq!(cycle["flags"], serde_json::json!([]), "{cycle}");
+    let faults: Vec<Value> = daemon
+        .json()
+        .into_iter()
+        .filter(|v| v["event"] == "fault")
+        .collect();
+    assert_eq!(faults.len(), 1, "only the bus loss: {faults:?}");
+    let phases: Vec<String> = daemon
+        .json()
+        .into_iter()
+        .filter(|v| v["event"] == "phase")
+        .map(|v| v["to"].as_str().unwrap_or("").to_string())
+        .collect();
+    let i = phases
+        .iter()
+        .position(|p| p == "faulted")
+        .expect("went faulted");
+    assert_eq!(phases[i + 1], "idle", "{phases:?}");
+    assert_eq!(phases[i + 2], "rest", "{phases:?}");
+    assert!(daemon.stop("-TERM").success());
+}
