@@ -190,17 +190,66 @@ fn write_json(out: &mut impl Write, value: &impl Serialize) -> Result<(), RunErr
     Ok(())
 }
 
+/// How a run begins.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunOptions {
+    /// Send every station the operator's start at once.
+    pub start: bool,
+    /// Start the stations' clock at the first frame on the bus instead of at
+    /// once (`rheod run --replay`): a recording cut at the original run's
+    /// first frame and replayed by `canplayer` then lines up with the
+    /// stations' clock to within the bus latency, so every timed decision
+    /// falls on the same samples as in the original run.
+    pub clock_from_first_frame: bool,
+}
+
+/// A measurement line: `"record": kind` and the record's fields.
+fn write_record(
+    out: &mut impl Write,
+    kind: &'static str,
+    body: &impl Serialize,
+) -> Result<(), RunError> {
+    let line = crate::demo::DemoLine {
+        record: kind,
+        body,
+        truth: None::<()>,
+    };
+    write_json(out, &line)
+}
+
 /// Drive `set` over `bus` until `shutdown` completes; JSON lines to `out`.
-/// `start` sends every station the operator's start at once.
 pub async fn run_stations<T: Transport>(
     mut set: StationSet,
     mut bus: T,
-    start: bool,
+    opts: RunOptions,
     shutdown: impl Future<Output = ()>,
     out: &mut impl Write,
 ) -> Result<RunSummary, RunError> {
-    let epoch = Instant::now();
-    let now = || epoch.elapsed();
+    tokio::pin!(shutdown);
+    let mut first = None;
+    if opts.clock_from_first_frame {
+        write_json(
+            out,
+            &EventLine {
+                event: "waiting",
+                t_s: 0.0,
+                body: &serde_json::json!({"for": "first frame"}),
+            },
+        )?;
+        tokio::select! {
+            () = &mut shutdown => return Ok(RunSummary { bus: bus.stats(), ..RunSummary::default() }),
+            ev = async {
+                loop {
+                    if let Ok(BusEvent::Frame(f, at)) = bus.recv().await {
+                        break (f, at);
+                    }
+                }
+            } => first = Some(ev),
+        }
+    }
+    let mut clock = StationClock::new(first.and_then(|(_, at)| at));
+    let epoch = clock.epoch;
+    let start = opts.start;
     let mut summary = RunSummary::default();
     let mut unsent_while_down = 0u64;
     #[derive(Serialize)]
@@ -221,32 +270,34 @@ pub async fn run_stations<T: Transport>(
         },
     )?;
     if start {
-        set.handle_command(now(), OperatorCommand::Start);
+        set.handle_command(clock.now(), OperatorCommand::Start);
+    }
+    if let Some((f, at)) = first {
+        set.handle_frame(clock.frame_time(at), &f);
     }
     drain(
         &mut set,
         &mut bus,
-        now(),
+        clock.now(),
         out,
         &mut summary,
         &mut unsent_while_down,
     )
     .await?;
-    tokio::pin!(shutdown);
     loop {
         let deadline = set.poll_timeout().map(|d| epoch + d);
         tokio::select! {
             biased;
             () = &mut shutdown => {
                 tracing::info!("shutdown: every station to its safe state");
-                set.handle_command(now(), OperatorCommand::Abort);
-                drain(&mut set, &mut bus, now(), out, &mut summary, &mut unsent_while_down).await?;
+                set.handle_command(clock.now(), OperatorCommand::Abort);
+                drain(&mut set, &mut bus, clock.now(), out, &mut summary, &mut unsent_while_down).await?;
                 break;
             }
             ev = bus.recv() => match ev {
-                Ok(BusEvent::Frame(f)) => set.handle_frame(now(), &f),
+                Ok(BusEvent::Frame(f, at)) => set.handle_frame(clock.frame_time(at), &f),
                 Ok(BusEvent::State(state)) => {
-                    let t = now();
+                    let t = clock.now();
                     tracing::warn!(state = state.tag(), "CAN bus state");
                     #[derive(Serialize)]
                     struct Bus { state: &'static str }
@@ -269,12 +320,12 @@ pub async fn run_stations<T: Transport>(
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
-            () = sleep_until(deadline) => set.handle_timeout(now()),
+            () = sleep_until(deadline) => set.handle_timeout(clock.now()),
         }
         drain(
             &mut set,
             &mut bus,
-            now(),
+            clock.now(),
             out,
             &mut summary,
             &mut unsent_while_down,
@@ -283,6 +334,48 @@ pub async fn run_stations<T: Transport>(
     }
     summary.bus = bus.stats();
     Ok(summary)
+}
+
+/// Frames and timers more than this far apart from the monotonic clock are
+/// timed by the monotonic clock (the wall clock was stepped).
+const MAX_TIMESTAMP_SKEW: Duration = Duration::from_millis(500);
+
+/// The stations' time since the epoch. Timers run on the monotonic clock; a
+/// frame is timed by its kernel receive timestamp on the same scale, so the
+/// samples of a measurement carry their bus arrival times, not the loop's
+/// scheduling delay (and a recording replayed by canplayer is timed as it was
+/// recorded). Never goes backwards; a timestamp far from the monotonic clock
+/// (a stepped wall clock) is ignored.
+struct StationClock {
+    epoch: Instant,
+    epoch_wall: std::time::SystemTime,
+    last: Duration,
+}
+
+impl StationClock {
+    /// Epoch now, or (replay) at the wall-clock time `first_frame`.
+    fn new(first_frame: Option<std::time::SystemTime>) -> Self {
+        StationClock {
+            epoch: Instant::now(),
+            epoch_wall: first_frame.unwrap_or_else(std::time::SystemTime::now),
+            last: Duration::ZERO,
+        }
+    }
+
+    fn now(&mut self) -> Duration {
+        self.last = self.epoch.elapsed().max(self.last);
+        self.last
+    }
+
+    fn frame_time(&mut self, at: Option<std::time::SystemTime>) -> Duration {
+        let mono = self.epoch.elapsed();
+        let t = at
+            .and_then(|w| w.duration_since(self.epoch_wall).ok())
+            .filter(|t| t.abs_diff(mono) < MAX_TIMESTAMP_SKEW)
+            .unwrap_or(mono);
+        self.last = t.max(self.last);
+        self.last
+    }
 }
 
 async fn sleep_until(deadline: Option<Instant>) {
@@ -310,25 +403,11 @@ async fn drain<T: Transport>(
             },
             Output::Record(r) => {
                 summary.records += 1;
-                write_json(
-                    out,
-                    &crate::demo::DemoLine {
-                        record: "cycle",
-                        body: &*r,
-                        truth: None::<()>,
-                    },
-                )?;
+                write_record(out, "cycle", &*r)?;
             }
             Output::Interval(r) => {
                 summary.records += 1;
-                write_json(
-                    out,
-                    &crate::demo::DemoLine {
-                        record: "interval",
-                        body: &*r,
-                        truth: None::<()>,
-                    },
-                )?;
+                write_record(out, "interval", &*r)?;
             }
             Output::Fault(f) => {
                 summary.faults += 1;

@@ -32,8 +32,11 @@ for tool in qemu-system-x86_64 busybox candump canplayer ip; do
 done
 
 echo "vm: building the test binaries"
-cargo test --workspace --locked --no-run --message-format=json-render-diagnostics 2>/dev/null \
-  > "$VM/build.json"
+if ! cargo test --workspace --locked --no-run --message-format=json-render-diagnostics \
+  > "$VM/build.json"; then
+  echo "vm: FAILED — the test binaries did not build" >&2
+  exit 1
+fi
 exe_of() { # $1: target name, $2: kind (test|bin)
   python3 - "$1" "$2" "$VM/build.json" <<'EOF'
 import json, sys

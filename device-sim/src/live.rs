@@ -39,7 +39,7 @@ pub async fn run_plant<T: Transport>(
             biased;
             () = &mut shutdown => break,
             ev = bus.recv() => match ev {
-                Ok(BusEvent::Frame(f)) => plant.handle_frame(now(), &f),
+                Ok(BusEvent::Frame(f, _)) => plant.handle_frame(now(), &f),
                 Ok(BusEvent::State(s)) => tracing::warn!(state = s.tag(), "CAN bus state"),
                 Err(TransportError::Closed) => return Err(TransportError::Closed),
                 Err(e) => {

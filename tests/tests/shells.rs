@@ -58,8 +58,17 @@ async fn wait_for(lines: &Lines, limit_s: u64, mut pred: impl FnMut(&Lines) -> b
     false
 }
 
-#[tokio::test(flavor = "current_thread", start_paused = true)]
-async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
+/// The rheod shell (Marsh station of the shipped config) and the device-sim
+/// shell (quick-oil) on one in-process bus; `control` gets the bus and the
+/// output lines and returns when the test has seen enough, then both shells
+/// are stopped (the station first, as at a SIGTERM).
+async fn wired<Fut: std::future::Future<Output = ()>>(
+    control: impl FnOnce(MemoryBus, Lines) -> Fut,
+) -> (
+    rheod::run::RunSummary,
+    device_sim::live::LiveSummary,
+    Vec<Value>,
+) {
     let cfg = marsh_only();
     let set = cfg.stations(Duration::ZERO).unwrap();
     let bus = MemoryBus::new();
@@ -71,11 +80,14 @@ async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
     let (stop_plant, plant_stopped) = tokio::sync::oneshot::channel::<()>();
     let lines = Lines::default();
     let mut out = lines.clone();
-
+    let opts = rheod::run::RunOptions {
+        start: true,
+        clock_from_first_frame: false,
+    };
     let station = run_stations(
         set,
         station_end,
-        true,
+        opts,
         async {
             let _ = station_stopped.await;
         },
@@ -89,21 +101,34 @@ async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
         },
         || {},
     );
+    let test = control(bus.clone(), lines.clone());
     let control = async {
+        test.await;
+        let _ = stop_station.send(());
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let _ = stop_plant.send(());
+    };
+    let (summary, plant_summary, ()) = tokio::join!(station, plant, control);
+    (summary.unwrap(), plant_summary.unwrap(), lines.values())
+}
+
+fn in_fill(cycle: u64) -> impl FnMut(&Lines) -> bool {
+    move |l| {
+        l.values()
+            .iter()
+            .any(|v| v["event"] == "phase" && v["to"] == "fill" && v["cycle"] == cycle)
+    }
+}
+
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
+    let (summary, plant_summary, values) = wired(|bus, lines| async move {
         assert!(
             wait_for(&lines, 60, |l| l.count("record", "cycle") >= 1).await,
             "first cycle"
         );
         // Into the next fill, then pull the bus for 5 s.
-        assert!(
-            wait_for(&lines, 30, |l| l
-                .values()
-                .iter()
-                .any(|v| v["event"] == "phase"
-                    && v["to"] == "fill"
-                    && v["cycle"] == 2))
-            .await
-        );
+        assert!(wait_for(&lines, 30, in_fill(2)).await);
         tokio::time::sleep(Duration::from_secs(1)).await;
         bus.set_up(false);
         tokio::time::sleep(Duration::from_secs(5)).await;
@@ -112,15 +137,8 @@ async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
             wait_for(&lines, 90, |l| l.count("record", "cycle") >= 2).await,
             "a cycle after the outage"
         );
-        let _ = stop_station.send(());
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        let _ = stop_plant.send(());
-    };
-    let (summary, plant_summary, ()) = tokio::join!(station, plant, control);
-    let summary = summary.unwrap();
-    let plant_summary = plant_summary.unwrap();
-
-    let values = lines.values();
+    })
+    .await;
     let faults: Vec<&Value> = values.iter().filter(|v| v["event"] == "fault").collect();
     assert_eq!(faults.len(), 1, "{faults:?}");
     assert_eq!(faults[0]["interlock"], "bus_lost");
@@ -144,4 +162,33 @@ async fn shells_run_a_cycle_survive_an_outage_and_stop_safe() {
         "commands refused while the bus was down"
     );
     assert!(plant_summary.unsent_while_down > 0);
+}
+
+/// Bus-off and controller restart (from error frames) act as loss and return.
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn bus_off_trips_and_a_controller_restart_resumes() {
+    let (_, _, values) = wired(|bus, lines| async move {
+        assert!(wait_for(&lines, 60, in_fill(1)).await);
+        bus.report(transport::BusState::ErrorPassive);
+        bus.report(transport::BusState::BusOff);
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        bus.report(transport::BusState::Restarted);
+        assert!(
+            wait_for(&lines, 90, |l| l.count("record", "cycle") >= 1).await,
+            "a cycle after the restart"
+        );
+    })
+    .await;
+    let faults: Vec<&Value> = values.iter().filter(|v| v["event"] == "fault").collect();
+    assert_eq!(faults.len(), 1, "{faults:?}");
+    assert_eq!(faults[0]["interlock"], "bus_lost");
+    assert_eq!(faults[0]["state"], "bus_off");
+    let states: Vec<&Value> = values
+        .iter()
+        .filter(|v| v["event"] == "bus")
+        .map(|v| &v["state"])
+        .collect();
+    assert_eq!(states, ["error_passive", "bus_off", "restarted"]);
+    let cycle = values.iter().find(|v| v["record"] == "cycle").unwrap();
+    assert_eq!(cycle["flags"], serde_json::json!([]));
 }

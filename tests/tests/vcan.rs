@@ -297,8 +297,8 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     let dir = artefacts();
     let config = write_config(&dir, "rheod-sim.toml", false, &ifname);
     let mut dump = candump(&dir, &ifname);
-    let _marsh_rig = device_sim("quick-oil", 0, &ifname);
-    let _helical_rig = device_sim("quick-helical", 1, &ifname);
+    let mut marsh_rig = device_sim("quick-oil", 0, &ifname);
+    let mut helical_rig = device_sim("quick-helical", 1, &ifname);
     let t0 = Instant::now();
     let mut daemon = rheod(&config);
     // The stations' clock starts at the ready line (seen within 50 ms).
@@ -328,6 +328,9 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     let last_phase = after.iter().rev().find(|v| v["event"] == "phase").unwrap();
     assert_eq!(last_phase["to"], "idle", "SIGTERM left the stations safe");
     dump.stop("-INT");
+    // The rigs must be gone before the replay: the recording plays their part.
+    assert!(marsh_rig.stop("-TERM").success());
+    assert!(helical_rig.stop("-TERM").success());
 
     let mu = cycle["viscosity_pa_s"].as_f64().unwrap();
     assert!((mu / 0.02 - 1.0).abs() < 0.03, "viscosity {mu}");
@@ -365,13 +368,27 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     std::fs::copy(&log_path, dir.join("cycle.log")).unwrap();
     std::fs::write(dir.join("cycle.record.json"), cycle.to_string()).unwrap();
 
-    // The plant's side of the marsh cycle, from rheod's start on, for canplayer.
+    // The plant's side of the Marsh cycle, from the original rheod's first
+    // frame (its NMT start, at its clock's zero) on, for canplayer: the
+    // station's commands and the helical slot are left out.
+    let t0_s = records
+        .iter()
+        .find(|r| r.frame.id().raw() == 0 && r.timestamp.as_secs_f64() >= ready_at - 1.0)
+        .map(|r| r.timestamp.as_secs_f64())
+        .expect("rheod's NMT start in the recording");
+    let finished_s = cycle["finished_s"].as_f64().unwrap();
     let plant_only: Vec<&protocol::candump::LogRecord> = records
         .iter()
         .filter(|r| {
             let id = r.frame.id().raw();
             let node = id & 0x7F;
-            r.timestamp.as_secs_f64() >= ready_at && id & 0x780 != 0x200 && id != 0 && node < 32
+            let t = r.timestamp.as_secs_f64();
+            // Up to the record (the end of weighing): what follows is the
+            // original station's next phase, which a replayed station a
+            // sample behind would take for a disobedient valve.
+            t >= t0_s
+                && t <= t0_s + finished_s + 0.2
+                && (id == 0 || (id & 0x780 != 0x200 && node < 32))
         })
         .collect();
     std::fs::write(
@@ -385,7 +402,17 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
 
 fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value) {
     let config = write_config(dir, "rheod-marsh.toml", true, ifname);
-    let mut daemon = rheod(&config);
+    let mut daemon = Proc::spawn(
+        "rheod --replay",
+        Command::new(bin("rheod"))
+            .args(["run", "--replay", "--config"])
+            .arg(&config),
+    );
+    daemon.wait_for(
+        "waiting for the first frame",
+        Duration::from_secs(60),
+        |v| v["event"] == "waiting",
+    );
     let mut player = Proc::spawn(
         "canplayer",
         Command::new("canplayer")

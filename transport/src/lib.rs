@@ -30,8 +30,11 @@ use std::future::Future;
 /// What the bus can tell its user.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BusEvent {
-    /// A data or remote frame from another node.
-    Frame(CanFrame),
+    /// A data or remote frame from another node, with the kernel's receive
+    /// timestamp (wall clock) when the transport has one. The timestamp is
+    /// the same for every socket that received the frame (candump's too),
+    /// and free of the receiver's scheduling delay.
+    Frame(CanFrame, Option<std::time::SystemTime>),
     /// The bus or its controller changed state.
     State(BusState),
 }
@@ -208,5 +211,37 @@ mod tests {
         let ext = CanFrame::new(CanId::Extended(0x180 + 40), &[]).unwrap();
         assert!(!f.matches(&ext));
         assert!(!Filter::ALL.matches(&ext));
+    }
+}
+
+/// The shells' logging: `tracing` lines on stderr (journald takes them as
+/// they are), at the level `RUST_LOG` names (`error` … `trace`; default
+/// `warn`).
+pub fn init_logging() {
+    let level = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|v| v.parse::<tracing::Level>().ok())
+        .unwrap_or(tracing::Level::WARN);
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(level)
+        .init();
+}
+
+/// The shells' stop condition: SIGTERM (systemd, `kill`) or SIGINT (Ctrl-C).
+/// Completes once either arrives.
+pub async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    match signal(SignalKind::terminate()) {
+        Ok(mut term) => {
+            tokio::select! {
+                _ = term.recv() => {}
+                _ = tokio::signal::ctrl_c() => {}
+            }
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "no SIGTERM handler; stopping on Ctrl-C only");
+            let _ = tokio::signal::ctrl_c().await;
+        }
     }
 }

@@ -100,7 +100,7 @@ impl MemoryBus {
             if p.id == from || !p.filters.iter().any(|f| f.matches(frame)) {
                 return true;
             }
-            p.tx.send(BusEvent::Frame(*frame)).is_ok()
+            p.tx.send(BusEvent::Frame(*frame, None)).is_ok()
         });
         Ok(())
     }
@@ -116,7 +116,7 @@ impl Drop for MemoryEndpoint {
 impl Transport for MemoryEndpoint {
     async fn recv(&mut self) -> Result<BusEvent, TransportError> {
         let ev = self.rx.recv().await.ok_or(TransportError::Closed)?;
-        if let BusEvent::Frame(_) = ev {
+        if let BusEvent::Frame(..) = ev {
             self.stats.rx_frames += 1;
         }
         if let BusEvent::State(s) = ev {
@@ -162,8 +162,14 @@ mod tests {
         a.send(&frame(0x180 + 8)).await.unwrap(); // slot 0: b filters it out
         a.send(&frame(0x180 + 40)).await.unwrap(); // slot 1
         b.send(&frame(0x200 + 41)).await.unwrap();
-        assert_eq!(b.recv().await.unwrap(), BusEvent::Frame(frame(0x180 + 40)));
-        assert_eq!(a.recv().await.unwrap(), BusEvent::Frame(frame(0x200 + 41)));
+        assert_eq!(
+            b.recv().await.unwrap(),
+            BusEvent::Frame(frame(0x180 + 40), None)
+        );
+        assert_eq!(
+            a.recv().await.unwrap(),
+            BusEvent::Frame(frame(0x200 + 41), None)
+        );
         assert_eq!(a.stats().tx_frames, 2);
     }
 
@@ -178,7 +184,7 @@ mod tests {
         bus.set_up(true);
         assert_eq!(b.recv().await.unwrap(), BusEvent::State(BusState::Up));
         a.send(&frame(1)).await.unwrap();
-        assert_eq!(b.recv().await.unwrap(), BusEvent::Frame(frame(1)));
+        assert_eq!(b.recv().await.unwrap(), BusEvent::Frame(frame(1), None));
         assert_eq!(a.stats().tx_failed, 1);
         assert_eq!(b.stats().losses, 1);
     }

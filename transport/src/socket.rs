@@ -189,6 +189,7 @@ impl SocketCan {
             .collect();
         sock.set_filters(&kernel)?;
         sock.set_error_filter_accept_all()?;
+        sock.set_recv_timestamp(true)?;
         Ok(sock)
     }
 
@@ -201,7 +202,11 @@ impl SocketCan {
         }
     }
 
-    fn handle_socket_frame(&mut self, f: socketcan::CanFrame) -> Option<BusEvent> {
+    fn handle_socket_frame(
+        &mut self,
+        f: socketcan::CanFrame,
+        at: std::time::SystemTime,
+    ) -> Option<BusEvent> {
         match f {
             socketcan::CanFrame::Error(e) => {
                 self.stats.error_frames += 1;
@@ -218,7 +223,7 @@ impl SocketCan {
             other => {
                 let frame = from_socketcan(&other)?;
                 self.stats.rx_frames += 1;
-                Some(BusEvent::Frame(frame))
+                Some(BusEvent::Frame(frame, Some(at)))
             }
         }
     }
@@ -270,9 +275,9 @@ impl Transport for SocketCan {
                         }
                     }
                 }
-                Some(sock) => match sock.read_frame().await {
-                    Ok(f) => {
-                        if let Some(ev) = self.handle_socket_frame(f) {
+                Some(sock) => match sock.read_frame_with_timestamp().await {
+                    Ok((f, at)) => {
+                        if let Some(ev) = self.handle_socket_frame(f, at) {
                             return Ok(ev);
                         }
                     }

@@ -3,18 +3,19 @@
 
 use rheod::analyze;
 use rheod::demo::{self, DemoOptions};
-use rheod::run::{receive_filters, run_stations, RunConfig};
+use rheod::run::{receive_filters, run_stations, RunConfig, RunOptions};
 use std::io::Write;
 use std::process::ExitCode;
 use transport::SocketCan;
 
 const USAGE: &str = "\
 usage:
-  rheod run [--config FILE]
+  rheod run [--config FILE] [--replay]
       Run the stations of FILE (default /etc/rheod/rheod.toml) on its CAN interface until
       SIGINT or SIGTERM, which put every station in its safe state. One JSON line per
       measurement, fault, phase change and bus state. deploy/rheod-sim.toml runs against
-      device-sim on vcan0.
+      device-sim on vcan0. --replay starts the stations' clock at the first frame on the
+      bus, for a recording replayed with canplayer (cut at the original run's first frame).
   rheod decode --input LOG
       Decode a candump log (candump -l format) with the DBC's names: one JSON line per
       frame of slot 0 with every signal's physical value.
@@ -32,14 +33,7 @@ usage:
 
 fn main() -> ExitCode {
     // RUST_LOG names one level (error, warn, info, debug, trace); default warn.
-    let level = std::env::var("RUST_LOG")
-        .ok()
-        .and_then(|v| v.parse::<tracing::Level>().ok())
-        .unwrap_or(tracing::Level::WARN);
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_max_level(level)
-        .init();
+    transport::init_logging();
     let args: Vec<String> = std::env::args().skip(1).collect();
     match run(&args) {
         Ok(()) => ExitCode::SUCCESS,
@@ -92,7 +86,13 @@ impl Flags {
 fn run(args: &[String]) -> Result<(), String> {
     match args.first().map(String::as_str) {
         Some("run") => {
-            let f = Flags::parse(&args[1..], &["--config"])?;
+            let replay = args.iter().any(|a| a == "--replay");
+            let rest: Vec<String> = args[1..]
+                .iter()
+                .filter(|a| *a != "--replay")
+                .cloned()
+                .collect();
+            let f = Flags::parse(&rest, &["--config"])?;
             let path = f.get("--config").unwrap_or("/etc/rheod/rheod.toml");
             let cfg = RunConfig::load(std::path::Path::new(path)).map_err(|e| e.to_string())?;
             // The helical stations build their duct tables here, before the bus.
@@ -108,10 +108,18 @@ fn run(args: &[String]) -> Result<(), String> {
                     .map_err(|e| e.to_string())?;
                 tracing::info!(interface = %cfg.interface, "on the bus");
                 let stdout = std::io::stdout();
-                let summary =
-                    run_stations(set, bus, cfg.start, shutdown_signal(), &mut stdout.lock())
-                        .await
-                        .map_err(|e| e.to_string())?;
+                let summary = run_stations(
+                    set,
+                    bus,
+                    RunOptions {
+                        start: cfg.start,
+                        clock_from_first_frame: replay,
+                    },
+                    transport::shutdown_signal(),
+                    &mut stdout.lock(),
+                )
+                .await
+                .map_err(|e| e.to_string())?;
                 eprintln!(
                     "rheod: stopped in the safe state; {} records, {} faults; bus {:?}",
                     summary.records, summary.faults, summary.bus
@@ -304,21 +312,5 @@ fn run(args: &[String]) -> Result<(), String> {
         }
         Some("-h" | "--help") | None => Err(USAGE.trim_end().to_string()),
         Some(other) => Err(format!("unknown command {other:?}\n{USAGE}")),
-    }
-}
-
-/// SIGINT or SIGTERM.
-async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = term.recv() => {}
-                _ = tokio::signal::ctrl_c() => {}
-            }
-        }
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-        }
     }
 }

@@ -20,14 +20,7 @@ usage:
 ";
 
 fn main() -> ExitCode {
-    let level = std::env::var("RUST_LOG")
-        .ok()
-        .and_then(|v| v.parse::<tracing::Level>().ok())
-        .unwrap_or(tracing::Level::WARN);
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_max_level(level)
-        .init();
+    transport::init_logging();
     let args: Vec<String> = std::env::args().skip(1).collect();
     match run(&args) {
         Ok(()) => ExitCode::SUCCESS,
@@ -113,7 +106,7 @@ fn run(args: &[String]) -> Result<(), String> {
                 filters.push(Filter::NMT);
                 let bus = SocketCan::open(&o.interface, &filters).map_err(|e| e.to_string())?;
                 let slots: Vec<u8> = o.slots.iter().map(|s| s.get()).collect();
-                let summary = run_plant(plant, bus, shutdown_signal(), || {
+                let summary = run_plant(plant, bus, transport::shutdown_signal(), || {
                     println!(
                         "{{\"event\":\"ready\",\"scene\":{:?},\"interface\":{:?},\"slots\":{slots:?}}}",
                         scene.name, o.interface
@@ -126,21 +119,5 @@ fn run(args: &[String]) -> Result<(), String> {
             })
         }
         _ => Err(USAGE.trim_end().into()),
-    }
-}
-
-/// SIGINT or SIGTERM.
-async fn shutdown_signal() {
-    use tokio::signal::unix::{signal, SignalKind};
-    match signal(SignalKind::terminate()) {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = term.recv() => {}
-                _ = tokio::signal::ctrl_c() => {}
-            }
-        }
-        Err(_) => {
-            let _ = tokio::signal::ctrl_c().await;
-        }
     }
 }
