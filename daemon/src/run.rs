@@ -201,6 +201,11 @@ pub struct RunOptions {
     /// stations' clock to within the bus latency, so every timed decision
     /// falls on the same samples as in the original run.
     pub clock_from_first_frame: bool,
+    /// With `clock_from_first_frame`: how long after its clock's zero the
+    /// original run's first frame went out (its ready line's `epoch_unix_s`
+    /// against the frame's timestamp in the recording), so that the replay's
+    /// zero falls where the original's did, not a send latency later.
+    pub first_frame_lead: Duration,
 }
 
 /// A measurement line: `"record": kind` and the record's fields.
@@ -247,7 +252,12 @@ pub async fn run_stations<T: Transport>(
             } => first = Some(ev),
         }
     }
-    let mut clock = StationClock::new(first.and_then(|(_, at)| at));
+    let lead = if first.is_some() {
+        opts.first_frame_lead
+    } else {
+        Duration::ZERO
+    };
+    let mut clock = StationClock::new(first.and_then(|(_, at)| at), lead);
     let epoch = clock.epoch;
     let start = opts.start;
     let mut summary = RunSummary::default();
@@ -255,6 +265,8 @@ pub async fn run_stations<T: Transport>(
     #[derive(Serialize)]
     struct Ready {
         stations: Vec<String>,
+        /// The stations' clock zero on the wall clock.
+        epoch_unix_s: f64,
     }
     let names = set
         .stations()
@@ -266,11 +278,18 @@ pub async fn run_stations<T: Transport>(
         &EventLine {
             event: "ready",
             t_s: 0.0,
-            body: &Ready { stations: names },
+            body: &Ready {
+                stations: names,
+                epoch_unix_s: clock
+                    .epoch_wall
+                    .duration_since(std::time::SystemTime::UNIX_EPOCH)
+                    .map_or(0.0, |d| d.as_secs_f64()),
+            },
         },
     )?;
     if start {
-        set.handle_command(clock.now(), OperatorCommand::Start);
+        // At the clock's zero, where the original run of a replay started too.
+        set.handle_command(Duration::ZERO, OperatorCommand::Start);
     }
     if let Some((f, at)) = first {
         set.handle_frame(clock.frame_time(at), &f);
@@ -353,11 +372,12 @@ struct StationClock {
 }
 
 impl StationClock {
-    /// Epoch now, or (replay) at the wall-clock time `first_frame`.
-    fn new(first_frame: Option<std::time::SystemTime>) -> Self {
+    /// Epoch now, or (replay) `lead` before the wall-clock time `first_frame`.
+    fn new(first_frame: Option<std::time::SystemTime>, lead: Duration) -> Self {
+        let now = Instant::now();
         StationClock {
-            epoch: Instant::now(),
-            epoch_wall: first_frame.unwrap_or_else(std::time::SystemTime::now),
+            epoch: now.checked_sub(lead).unwrap_or(now),
+            epoch_wall: first_frame.map_or_else(std::time::SystemTime::now, |t| t - lead),
             last: Duration::ZERO,
         }
     }

@@ -83,6 +83,7 @@ async fn wired<Fut: std::future::Future<Output = ()>>(
     let opts = rheod::run::RunOptions {
         start: true,
         clock_from_first_frame: false,
+        first_frame_lead: Duration::ZERO,
     };
     let station = run_stations(
         set,

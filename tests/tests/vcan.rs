@@ -301,7 +301,14 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     let mut helical_rig = device_sim("quick-helical", 1, &ifname);
     let t0 = Instant::now();
     let mut daemon = rheod(&config);
-    // The stations' clock starts at the ready line (seen within 50 ms).
+    let ready = daemon
+        .json()
+        .into_iter()
+        .find(|v| v["event"] == "ready")
+        .unwrap();
+    let epoch_unix_s = ready["epoch_unix_s"]
+        .as_f64()
+        .expect("epoch in the ready line");
     let ready_at = unix_s(SystemTime::now());
     let cycle = daemon.wait_for(
         "a Marsh cycle record",
@@ -377,6 +384,11 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
         .map(|r| r.timestamp.as_secs_f64())
         .expect("rheod's NMT start in the recording");
     let finished_s = cycle["finished_s"].as_f64().unwrap();
+    let lead_s = t0_s - epoch_unix_s;
+    println!(
+        "vcan: the original's first frame left {:.1} ms after its clock zero",
+        lead_s * 1e3
+    );
     let plant_only: Vec<&protocol::candump::LogRecord> = records
         .iter()
         .filter(|r| {
@@ -396,16 +408,22 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
         protocol::candump::format_log(plant_only.iter().copied()),
     )
     .unwrap();
-    replay_gives_the_same_measurement(&dir, &ifname, &cycle);
+    replay_gives_the_same_measurement(&dir, &ifname, &cycle, lead_s);
     cantools_check(&dir);
 }
 
-fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value) {
+fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value, lead_s: f64) {
     let config = write_config(dir, "rheod-marsh.toml", true, ifname);
     let mut daemon = Proc::spawn(
         "rheod --replay",
         Command::new(bin("rheod"))
-            .args(["run", "--replay", "--config"])
+            .args([
+                "run",
+                "--replay",
+                "--replay-lead",
+                &format!("{lead_s:.6}"),
+                "--config",
+            ])
             .arg(&config),
     );
     daemon.wait_for(

@@ -10,12 +10,14 @@ use transport::SocketCan;
 
 const USAGE: &str = "\
 usage:
-  rheod run [--config FILE] [--replay]
+  rheod run [--config FILE] [--replay [--replay-lead SECONDS]]
       Run the stations of FILE (default /etc/rheod/rheod.toml) on its CAN interface until
       SIGINT or SIGTERM, which put every station in its safe state. One JSON line per
       measurement, fault, phase change and bus state. deploy/rheod-sim.toml runs against
       device-sim on vcan0. --replay starts the stations' clock at the first frame on the
-      bus, for a recording replayed with canplayer (cut at the original run's first frame).
+      bus, for a recording replayed with canplayer (cut at the original run's first frame);
+      --replay-lead is how long after the original's clock zero (its ready line's
+      epoch_unix_s) that first frame was recorded.
   rheod decode --input LOG
       Decode a candump log (candump -l format) with the DBC's names: one JSON line per
       frame of slot 0 with every signal's physical value.
@@ -92,7 +94,11 @@ fn run(args: &[String]) -> Result<(), String> {
                 .filter(|a| *a != "--replay")
                 .cloned()
                 .collect();
-            let f = Flags::parse(&rest, &["--config"])?;
+            let f = Flags::parse(&rest, &["--config", "--replay-lead"])?;
+            let lead_s: f64 = f.num("--replay-lead")?.unwrap_or(0.0);
+            if !(lead_s.is_finite() && (0.0..10.0).contains(&lead_s)) {
+                return Err("--replay-lead must be 0 to 10 seconds".into());
+            }
             let path = f.get("--config").unwrap_or("/etc/rheod/rheod.toml");
             let cfg = RunConfig::load(std::path::Path::new(path)).map_err(|e| e.to_string())?;
             // The helical stations build their duct tables here, before the bus.
@@ -114,6 +120,7 @@ fn run(args: &[String]) -> Result<(), String> {
                     RunOptions {
                         start: cfg.start,
                         clock_from_first_frame: replay,
+                        first_frame_lead: std::time::Duration::from_secs_f64(lead_s),
                     },
                     transport::shutdown_signal(),
                     &mut stdout.lock(),
