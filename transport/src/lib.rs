@@ -189,31 +189,6 @@ pub trait Transport {
     fn stats(&self) -> TransportStats;
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use protocol::CanId;
-
-    fn frame(id: u16) -> CanFrame {
-        CanFrame::new(CanId::Standard(id), &[1, 2]).unwrap()
-    }
-
-    #[test]
-    fn slot_filter_passes_only_that_slots_nodes() {
-        let f = Filter::slot(StationSlot::new(1).unwrap());
-        // Node 32+8 = 40: TPDO1 0x180 + 40, heartbeat 0x700 + 40.
-        assert!(f.matches(&frame(0x180 + 40)));
-        assert!(f.matches(&frame(0x700 + 40)));
-        assert!(!f.matches(&frame(0x180 + 8)));
-        assert!(!f.matches(&frame(0x180 + 72)));
-        assert!(!Filter::NMT.matches(&frame(0x180 + 40)));
-        assert!(Filter::NMT.matches(&frame(0)));
-        let ext = CanFrame::new(CanId::Extended(0x180 + 40), &[]).unwrap();
-        assert!(!f.matches(&ext));
-        assert!(!Filter::ALL.matches(&ext));
-    }
-}
-
 /// The shells' logging: `tracing` lines on stderr (journald takes them as
 /// they are), at the level `RUST_LOG` names (`error` … `trace`; default
 /// `warn`).
@@ -243,5 +218,30 @@ pub async fn shutdown_signal() {
             tracing::warn!(error = %e, "no SIGTERM handler; stopping on Ctrl-C only");
             let _ = tokio::signal::ctrl_c().await;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::CanId;
+
+    fn frame(id: u16) -> CanFrame {
+        CanFrame::new(CanId::Standard(id), &[1, 2]).unwrap()
+    }
+
+    #[test]
+    fn slot_filter_passes_only_that_slots_nodes() {
+        let f = Filter::slot(StationSlot::new(1).unwrap());
+        // Node 32+8 = 40: TPDO1 0x180 + 40, heartbeat 0x700 + 40.
+        assert!(f.matches(&frame(0x180 + 40)));
+        assert!(f.matches(&frame(0x700 + 40)));
+        assert!(!f.matches(&frame(0x180 + 8)));
+        assert!(!f.matches(&frame(0x180 + 72)));
+        assert!(!Filter::NMT.matches(&frame(0x180 + 40)));
+        assert!(Filter::NMT.matches(&frame(0)));
+        let ext = CanFrame::new(CanId::Extended(0x180 + 40), &[]).unwrap();
+        assert!(!f.matches(&ext));
+        assert!(!Filter::ALL.matches(&ext));
     }
 }
