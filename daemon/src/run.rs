@@ -170,6 +170,9 @@ pub struct RunSummary {
     pub records: u64,
     /// Fault records written.
     pub faults: u64,
+    /// Frames the stations wanted sent while the bus was down (since the last
+    /// return of the bus; logged when it returns).
+    pub unsent_while_down: u64,
     /// The transport's counters.
     pub bus: TransportStats,
 }
@@ -261,7 +264,6 @@ pub async fn run_stations<T: Transport>(
     let epoch = clock.epoch;
     let start = opts.start;
     let mut summary = RunSummary::default();
-    let mut unsent_while_down = 0u64;
     #[derive(Serialize)]
     struct Ready {
         stations: Vec<String>,
@@ -294,15 +296,7 @@ pub async fn run_stations<T: Transport>(
     if let Some((f, at)) = first {
         set.handle_frame(clock.frame_time(at), &f);
     }
-    drain(
-        &mut set,
-        &mut bus,
-        clock.now(),
-        out,
-        &mut summary,
-        &mut unsent_while_down,
-    )
-    .await?;
+    drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
     loop {
         let deadline = set.poll_timeout().map(|d| epoch + d);
         tokio::select! {
@@ -310,7 +304,7 @@ pub async fn run_stations<T: Transport>(
             () = &mut shutdown => {
                 tracing::info!("shutdown: every station to its safe state");
                 set.handle_command(clock.now(), OperatorCommand::Abort);
-                drain(&mut set, &mut bus, clock.now(), out, &mut summary, &mut unsent_while_down).await?;
+                drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
                 break;
             }
             ev = bus.recv() => match ev {
@@ -324,9 +318,9 @@ pub async fn run_stations<T: Transport>(
                     if state.is_lost() {
                         set.handle_bus_lost(t, state.tag());
                     } else if state.is_restored() {
-                        if unsent_while_down > 0 {
-                            tracing::warn!(frames = unsent_while_down, "frames not sent while the bus was down");
-                            unsent_while_down = 0;
+                        if summary.unsent_while_down > 0 {
+                            tracing::warn!(frames = summary.unsent_while_down, "frames not sent while the bus was down");
+                            summary.unsent_while_down = 0;
                         }
                         set.handle_bus_restored(t);
                     }
@@ -341,15 +335,7 @@ pub async fn run_stations<T: Transport>(
             },
             () = sleep_until(deadline) => set.handle_timeout(clock.now()),
         }
-        drain(
-            &mut set,
-            &mut bus,
-            clock.now(),
-            out,
-            &mut summary,
-            &mut unsent_while_down,
-        )
-        .await?;
+        drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
     }
     summary.bus = bus.stats();
     Ok(summary)
@@ -412,13 +398,12 @@ async fn drain<T: Transport>(
     now: Duration,
     out: &mut impl Write,
     summary: &mut RunSummary,
-    unsent_while_down: &mut u64,
 ) -> Result<(), RunError> {
     while let Some(o) = set.poll_output() {
         match o {
             Output::Transmit(f) => match bus.send(&f).await {
                 Ok(()) => {}
-                Err(TransportError::Down) => *unsent_while_down += 1,
+                Err(TransportError::Down) => summary.unsent_while_down += 1,
                 Err(e) => tracing::warn!(frame = %f, error = %e, "frame not sent"),
             },
             Output::Record(r) => {
