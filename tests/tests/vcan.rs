@@ -31,6 +31,13 @@ fn iface() -> String {
     std::env::var("RHEO_VCAN").unwrap_or_else(|_| "vcan0".into())
 }
 
+/// Say `line` on the real stderr: libtest captures `println!` of passing
+/// tests, and whether a test ran on a real bus must show in every report.
+fn report(line: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
+}
+
 /// `Some(interface)` when the tests can run; `None` (after saying so) when
 /// they must be skipped. Panics when vcan is required and missing.
 fn vcan_or_skip(test: &str) -> Option<String> {
@@ -40,10 +47,10 @@ fn vcan_or_skip(test: &str) -> Option<String> {
     match up {
         Some(true) => {
             let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
-            println!(
+            report(&format!(
                 "vcan: {test}: RUNNING on real SocketCAN interface {ifname} (kernel {})",
                 kernel.trim()
-            );
+            ));
             Some(ifname)
         }
         _ if required => panic!(
@@ -51,9 +58,9 @@ fn vcan_or_skip(test: &str) -> Option<String> {
             if up.is_some() { "down" } else { "missing" }
         ),
         _ => {
-            println!(
+            report(&format!(
                 "vcan: {test}: SKIPPED — no {ifname} on this host (CI runs it in a VM: deploy/vm/run-vcan-tests.sh)"
-            );
+            ));
             None
         }
     }
