@@ -9,6 +9,7 @@ use protocol::candump::{format_log, parse_log};
 use protocol::{CanFrame, CanId, FUNCTION_RPDO1};
 use rheod::demo::station_config_for;
 use rheod::harness::{Harness, LOG_EPOCH};
+use rheod::record::CycleRecord;
 use rheod::{OperatorCommand, Output, Station};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -46,6 +47,50 @@ fn record_cycle() -> (String, String) {
     (format_log(&h.take_log()), record)
 }
 
+/// Feed the plant's frames of a recording (times from the station's clock
+/// zero) into a fresh station, firing its own deadlines between them exactly
+/// as the harness does. Returns what it sent, with times, and its records.
+fn replay(
+    cfg: rheod::StationConfig,
+    frames: &[(Duration, CanFrame)],
+) -> (Vec<(Duration, CanFrame)>, Vec<Box<CycleRecord>>) {
+    let mut station = Station::new(cfg, Duration::ZERO).unwrap();
+    station.handle_command(Duration::ZERO, OperatorCommand::Start);
+    let mut sent: Vec<(Duration, CanFrame)> = Vec::new();
+    let mut records = Vec::new();
+    let mut drain = |st: &mut Station, t: Duration, sent: &mut Vec<(Duration, CanFrame)>| {
+        while let Some(o) = st.poll_output() {
+            match o {
+                Output::Transmit(f) => sent.push((t, f)),
+                Output::Record(r) => records.push(r),
+                _ => {}
+            }
+        }
+    };
+    drain(&mut station, Duration::ZERO, &mut sent);
+    let mut last = Duration::ZERO;
+    let mut i = 0;
+    while i < frames.len() {
+        let t = frames[i].0;
+        while let Some(d) = station.poll_timeout().filter(|&d| d > last && d < t) {
+            station.handle_timeout(d);
+            drain(&mut station, d, &mut sent);
+            last = d;
+        }
+        while i < frames.len() && frames[i].0 == t {
+            if !from_station(&frames[i].1) {
+                station.handle_frame(t, &frames[i].1).unwrap();
+                drain(&mut station, t, &mut sent);
+            }
+            i += 1;
+        }
+        station.handle_timeout(t);
+        drain(&mut station, t, &mut sent);
+        last = t;
+    }
+    (sent, records)
+}
+
 #[test]
 fn replayed_log_gives_the_same_commands_and_measurement() {
     let (log_path, rec_path) = (data("oil-cycle.log"), data("oil-cycle.record.json"));
@@ -60,42 +105,11 @@ fn replayed_log_gives_the_same_commands_and_measurement() {
     assert!(log.len() > 10_000, "a whole cycle: {} frames", log.len());
 
     let scene = device_sim::Scene::load("oil").unwrap();
-    let mut station = Station::new(station_config_for(&scene, 0), Duration::ZERO).unwrap();
-    station.handle_command(Duration::ZERO, OperatorCommand::Start);
-    let mut sent: Vec<(Duration, CanFrame)> = Vec::new();
-    let mut records = Vec::new();
-    let mut drain = |st: &mut Station, t: Duration, sent: &mut Vec<(Duration, CanFrame)>| {
-        while let Some(o) = st.poll_output() {
-            match o {
-                Output::Transmit(f) => sent.push((t, f)),
-                Output::Record(r) => records.push(r),
-                _ => {}
-            }
-        }
-    };
-    drain(&mut station, Duration::ZERO, &mut sent);
-    // Group the plant's frames by time, and between groups fire the core's
-    // own deadlines, exactly as the harness does.
-    let mut last = Duration::ZERO;
-    let mut i = 0;
-    while i < log.len() {
-        let t = log[i].timestamp - LOG_EPOCH;
-        while let Some(d) = station.poll_timeout().filter(|&d| d > last && d < t) {
-            station.handle_timeout(d);
-            drain(&mut station, d, &mut sent);
-            last = d;
-        }
-        while i < log.len() && log[i].timestamp - LOG_EPOCH == t {
-            if !from_station(&log[i].frame) {
-                station.handle_frame(t, &log[i].frame).unwrap();
-                drain(&mut station, t, &mut sent);
-            }
-            i += 1;
-        }
-        station.handle_timeout(t);
-        drain(&mut station, t, &mut sent);
-        last = t;
-    }
+    let frames: Vec<(Duration, CanFrame)> = log
+        .iter()
+        .map(|r| (r.timestamp - LOG_EPOCH, r.frame))
+        .collect();
+    let (sent, records) = replay(station_config_for(&scene, 0), &frames);
     let recorded: Vec<(Duration, CanFrame)> = log
         .iter()
         .filter(|r| from_station(&r.frame))
@@ -126,4 +140,68 @@ fn a_recording_is_reproducible() {
     let (b, rb) = record_cycle();
     assert_eq!(a, b);
     assert_eq!(ra, rb);
+}
+
+/// What `canplayer` does to a recording: every frame leaves up to 3 ms late
+/// (its sleeps and the scheduler), in order. A station replaying it must make
+/// the original's measurement, within the original's own uncertainty and with
+/// the same steps, even when a step's close sat right on a sample's edge.
+#[test]
+fn a_replay_with_canplayer_jitter_measures_the_same() {
+    let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/rheod-sim.toml");
+    let cfg = rheod::run::RunConfig::load(std::path::Path::new(p)).unwrap();
+    let scene = device_sim::Scene::load("quick-oil").unwrap();
+    let mut h = Harness::new(&scene, vec![cfg.marsh[0].clone()]).unwrap();
+    h.record_bus();
+    h.command(OperatorCommand::Start);
+    while h.records().is_empty() {
+        h.step();
+        assert!(h.now() < Duration::from_secs(120), "{:?}", h.faults());
+    }
+    let original = h.records()[0].clone();
+    let frames: Vec<(Duration, CanFrame)> = h
+        .take_log()
+        .iter()
+        .map(|r| (r.timestamp - LOG_EPOCH, r.frame))
+        .collect();
+    let mu = original.viscosity_pa_s.unwrap();
+    let sigma = original.viscosity_std_pa_s.unwrap();
+    let mut worst = 0.0f64;
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    for seed in 0..24 {
+        let mut prev = Duration::ZERO;
+        let jittered: Vec<(Duration, CanFrame)> = frames
+            .iter()
+            .map(|&(t, f)| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let late_us = (state >> 33) % 3000;
+                let t = (t + Duration::from_micros(late_us)).max(prev);
+                prev = t;
+                (t, f)
+            })
+            .collect();
+        let (_, records) = replay(cfg.marsh[0].clone(), &jittered);
+        assert!(!records.is_empty(), "seed {seed}: no record");
+        let r = &records[0];
+        assert_eq!(r.steps.len(), original.steps.len(), "seed {seed}: steps");
+        let d = (r.viscosity_pa_s.unwrap() - mu).abs() / sigma;
+        worst = worst.max(d);
+        assert!(
+            d <= 1.0,
+            "seed {seed}: viscosity {} against {mu} (σ {sigma}): {d:.2} σ",
+            r.viscosity_pa_s.unwrap()
+        );
+        for (a, b) in r.steps.iter().zip(&original.steps) {
+            assert!(
+                (a.dp_pa - b.dp_pa).abs() <= b.dp_sem_pa.max(a.dp_sem_pa) * 3.0,
+                "seed {seed}: step at {} Pa: Δp {} against {}",
+                b.setpoint_pa,
+                a.dp_pa,
+                b.dp_pa
+            );
+        }
+    }
+    println!("jittered replays: worst viscosity {worst:.2} σ from the original");
 }

@@ -253,6 +253,25 @@ fn secs(d: Duration) -> f64 {
     d.as_secs_f64()
 }
 
+/// Add a sample to a step's steady part unless it jumps away from it.
+///
+/// A sample further from the part's mean than five of its standard deviations
+/// plus the steadiness tolerance is the start of a transient (a gas bubble, a
+/// valve moving, or — when a recording is replayed — the plant already
+/// answering the original station's next setpoint), not a reading of the
+/// step: it stays out of the mean. The sliding window still sees it and ends
+/// the steady part if the transient persists. Returns whether it was admitted.
+fn admit_steady(part: &mut Stats, x: f64, rel_tol: f64, abs_tol: f64) -> bool {
+    if part.count() >= 5 {
+        let band = 5.0 * part.std() + rel_tol * part.mean().abs() + abs_tol;
+        if (x - part.mean()).abs() > band {
+            return false;
+        }
+    }
+    part.push(x);
+    true
+}
+
 fn window_stats(w: &SteadyWindow, from_s: f64) -> Stats {
     let mut s = Stats::default();
     for &(t, v) in w.samples() {
@@ -669,37 +688,46 @@ impl Station {
                     0.0
                 };
                 let dp = pressure_pa - p11;
+                let rel = self.cfg.steady_rel_tol;
                 match &mut self.phase {
                     Phase::Rest(r) => r.dp_zero.push(t, dp),
                     Phase::Fill(f) if !f.finishing => {
                         f.dp.push(t, dp - f.baseline.dp_zero_pa.0);
                         if let Some(s) = &mut f.steady {
-                            s.dp.push(dp - f.baseline.dp_zero_pa.0);
+                            admit_steady(
+                                &mut s.dp,
+                                dp - f.baseline.dp_zero_pa.0,
+                                rel,
+                                STEADY_ABS_DP_PA,
+                            );
                         }
                         self.evaluate_step(now);
                     }
                     _ => {}
                 }
             }
-            (Component::FlowMeter9, Reading::Flow { flow_m3_s, .. }) => match &mut self.phase {
-                Phase::Rest(r) => r.flow_zero.push(t, flow_m3_s),
-                Phase::Fill(f) => {
-                    let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
-                    f.volume.push(t, q);
-                    if !f.finishing {
-                        f.flow.push(t, q);
-                        if let Some(s) = &mut f.steady {
-                            s.flow.push(q);
+            (Component::FlowMeter9, Reading::Flow { flow_m3_s, .. }) => {
+                let rel = self.cfg.steady_rel_tol;
+                match &mut self.phase {
+                    Phase::Rest(r) => r.flow_zero.push(t, flow_m3_s),
+                    Phase::Fill(f) => {
+                        let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
+                        f.volume.push(t, q);
+                        if !f.finishing {
+                            f.flow.push(t, q);
+                            if let Some(s) = &mut f.steady {
+                                admit_steady(&mut s.flow, q, rel, STEADY_ABS_FLOW_M3_S);
+                            }
+                            self.evaluate_step(now);
                         }
-                        self.evaluate_step(now);
                     }
+                    Phase::Weigh(w) => {
+                        let q = flow_m3_s - w.fill.baseline.flow_zero_m3_s.0;
+                        w.fill.volume.push(t, q);
+                    }
+                    _ => {}
                 }
-                Phase::Weigh(w) => {
-                    let q = flow_m3_s - w.fill.baseline.flow_zero_m3_s.0;
-                    w.fill.volume.push(t, q);
-                }
-                _ => {}
-            },
+            }
             (Component::Gauge20, Reading::Pressure { pressure_pa, .. }) => {
                 if pressure_pa > self.cfg.tank_pressure_max_pa {
                     self.trip(
