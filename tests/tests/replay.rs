@@ -53,7 +53,7 @@ fn record_cycle() -> (String, String) {
 fn replay(
     cfg: rheod::StationConfig,
     frames: &[(Duration, CanFrame)],
-) -> (Vec<(Duration, CanFrame)>, Vec<Box<CycleRecord>>) {
+) -> (Vec<(Duration, CanFrame)>, Vec<CycleRecord>) {
     let mut station = Station::new(cfg, Duration::ZERO).unwrap();
     station.handle_command(Duration::ZERO, OperatorCommand::Start);
     let mut sent: Vec<(Duration, CanFrame)> = Vec::new();
@@ -62,7 +62,7 @@ fn replay(
         while let Some(o) = st.poll_output() {
             match o {
                 Output::Transmit(f) => sent.push((t, f)),
-                Output::Record(r) => records.push(r),
+                Output::Record(r) => records.push(*r),
                 _ => {}
             }
         }
@@ -128,7 +128,7 @@ fn replayed_log_gives_the_same_commands_and_measurement() {
     }
     assert_eq!(records.len(), 1);
     assert_eq!(
-        serde_json::to_string_pretty(&*records[0]).unwrap() + "\n",
+        serde_json::to_string_pretty(&records[0]).unwrap() + "\n",
         expected_record
     );
 }
