@@ -181,7 +181,19 @@ impl StationConfig {
 
     /// Check every field; the station refuses to start on an error.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        self.station_slot()?;
+        match self.problems().into_iter().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Every field that cannot work, each with the reason (for
+    /// `rheod check-config`, which reports them all at once).
+    pub fn problems(&self) -> Vec<ConfigError> {
+        let mut errs = Vec::new();
+        if let Err(e) = self.station_slot() {
+            errs.push(e);
+        }
         let positive = [
             ("tube_diameter_m", self.tube_diameter_m),
             ("tube_length_m", self.tube_length_m),
@@ -213,7 +225,7 @@ impl StationConfig {
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(ConfigError {
+                errs.push(ConfigError {
                     field,
                     reason: format!("must be a positive number, got {v}"),
                 });
@@ -240,32 +252,32 @@ impl StationConfig {
         ];
         for (field, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(ConfigError {
+                errs.push(ConfigError {
                     field,
                     reason: format!("must be a non-negative number, got {v}"),
                 });
             }
         }
         if self.fill_steps_pa.is_empty() {
-            return Err(ConfigError {
+            errs.push(ConfigError {
                 field: "fill_steps_pa",
                 reason: "needs at least one pressure step".into(),
             });
         }
         for &p in self.fill_steps_pa.iter().chain(self.fill_finish_pa.iter()) {
             if !(p.is_finite() && p > 0.0 && p < self.line_pressure_max_pa) {
-                return Err(ConfigError {
+                errs.push(ConfigError {
                     field: "fill_steps_pa",
                     reason: format!("step {p} Pa must be positive and below line_pressure_max_pa"),
                 });
             }
         }
         if self.step_steady_s < self.steady_window_s {
-            return Err(ConfigError {
+            errs.push(ConfigError {
                 field: "step_steady_s",
                 reason: "must be at least steady_window_s".into(),
             });
         }
-        Ok(())
+        errs
     }
 }

@@ -131,11 +131,25 @@ pub enum HelicalError {
 impl HelicalConfig {
     /// Check the config; returns its slot.
     pub fn validate(&self) -> Result<StationSlot, HelicalError> {
+        if let Some(e) = self.problems().into_iter().next() {
+            return Err(e);
+        }
+        StationSlot::new(self.slot).ok_or_else(|| HelicalError::Config {
+            field: "slot",
+            reason: "not in 0..4".into(),
+        })
+    }
+
+    /// Every field that cannot work (for `rheod check-config`).
+    pub fn problems(&self) -> Vec<HelicalError> {
         let bad = |field: &'static str, reason: &str| HelicalError::Config {
             field,
             reason: reason.into(),
         };
-        let slot = StationSlot::new(self.slot).ok_or_else(|| bad("slot", "not in 0..4"))?;
+        let mut errs = Vec::new();
+        if StationSlot::new(self.slot).is_none() {
+            errs.push(bad("slot", "not in 0..4"));
+        }
         for (f, v) in [
             ("height_m", self.height_m),
             ("width_m", self.width_m),
@@ -155,7 +169,7 @@ impl HelicalConfig {
             ("laminar_reynolds_max", self.laminar_reynolds_max),
         ] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(bad(f, "must be a positive number"));
+                errs.push(bad(f, "must be a positive number"));
             }
         }
         if self.sweep_openings_pct.is_empty()
@@ -164,27 +178,27 @@ impl HelicalConfig {
                 .iter()
                 .any(|o| !(*o > 0.0 && *o <= 100.0))
         {
-            return Err(bad("sweep_openings_pct", "needs openings in (0, 100] %"));
+            errs.push(bad("sweep_openings_pct", "needs openings in (0, 100] %"));
         }
         if self.points_per_step == 0 {
-            return Err(bad("points_per_step", "must be at least 1"));
+            errs.push(bad("points_per_step", "must be at least 1"));
         }
         if self
             .second_length_m
             .is_some_and(|l| !(l > 0.0 && l < self.length_m))
         {
-            return Err(bad(
+            errs.push(bad(
                 "second_length_m",
                 "must be positive and shorter than length_m",
             ));
         }
         if !(self.start_delay_s.is_finite() && self.start_delay_s >= 0.0) {
-            return Err(bad("start_delay_s", "must be 0 or more"));
+            errs.push(bad("start_delay_s", "must be 0 or more"));
         }
         if !(self.bus_resume_s.is_finite() && self.bus_resume_s >= 0.0) {
-            return Err(bad("bus_resume_s", "must be 0 or more"));
+            errs.push(bad("bus_resume_s", "must be 0 or more"));
         }
-        Ok(slot)
+        errs
     }
 
     fn channel(&self) -> Channel {

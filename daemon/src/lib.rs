@@ -21,6 +21,7 @@ pub mod multi;
 pub mod record;
 pub mod rheology;
 pub mod run;
+pub mod service;
 pub mod station;
 pub mod steady;
 

@@ -170,6 +170,18 @@ impl StationSet {
         }
     }
 
+    /// An operator command to the station called `name`; false if there is
+    /// none.
+    pub fn handle_command_for(&mut self, now: Duration, name: &str, cmd: OperatorCommand) -> bool {
+        match self.stations.iter_mut().find(|s| s.name() == name) {
+            Some(s) => {
+                s.handle_command(now, cmd);
+                true
+            }
+            None => false,
+        }
+    }
+
     /// The bus went away (`down`, `bus_off`): every station to its safe state.
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
         for s in &mut self.stations {

@@ -13,7 +13,10 @@
 use crate::config::{ConfigError, StationConfig};
 use crate::helical::{HelicalConfig, HelicalError, HelicalStation};
 use crate::multi::{AnyStation, StationSet};
+use crate::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
+use crate::service::{HttpConfig, StoreConfig, WitsConfig};
 use crate::station::{OperatorCommand, Output, Station};
+use protocol::CanFrame;
 use serde::{Deserialize, Serialize};
 use std::future::Future;
 use std::io::Write;
@@ -49,6 +52,30 @@ pub struct RunConfig {
     /// Helical-channel stations.
     #[serde(default)]
     pub helical: Vec<HelicalConfig>,
+    /// Where the record store lives (default `/var/lib/rheod`, or systemd's
+    /// `$STATE_DIRECTORY` when set).
+    #[serde(default)]
+    pub data_dir: Option<std::path::PathBuf>,
+    /// The HTTP endpoints.
+    #[serde(default)]
+    pub http: HttpConfig,
+    /// The record store.
+    #[serde(default)]
+    pub store: StoreConfig,
+    /// The WITS0 serial feed (none without this table).
+    #[serde(default)]
+    pub wits: Option<WitsConfig>,
+}
+
+impl RunConfig {
+    /// The data directory: the config's, else `$STATE_DIRECTORY`, else
+    /// `/var/lib/rheod`.
+    pub fn data_dir(&self) -> std::path::PathBuf {
+        self.data_dir
+            .clone()
+            .or_else(|| std::env::var_os("STATE_DIRECTORY").map(Into::into))
+            .unwrap_or_else(|| "/var/lib/rheod".into())
+    }
 }
 
 fn yes() -> bool {
@@ -90,6 +117,9 @@ pub enum RunError {
         /// Why.
         source: HelicalError,
     },
+    /// The config has problems (each on a line: `key.path: reason`).
+    #[error("{0}")]
+    Invalid(String),
     /// No station, or two on one slot.
     #[error("stations: {0}")]
     Stations(String),
@@ -110,31 +140,23 @@ impl RunConfig {
             source,
         })?;
         Self::parse(&text).map_err(|e| match e {
-            RunError::Parse { message, .. } => RunError::Parse { path: p, message },
+            RunError::Invalid(message) => RunError::Parse { path: p, message },
             other => other,
         })
     }
 
-    /// Parse and check a config's text.
+    /// Parse and check a config's text: every problem found, one per line
+    /// with its key path (as `rheod check-config` prints them).
     pub fn parse(text: &str) -> Result<Self, RunError> {
-        let cfg: RunConfig = toml::from_str(text).map_err(|e| RunError::Parse {
-            path: String::new(),
-            message: e.to_string(),
-        })?;
-        if cfg.marsh.is_empty() && cfg.helical.is_empty() {
-            return Err(RunError::Stations(
-                "no station: add a [[marsh]] or [[helical]] table".into(),
-            ));
-        }
-        for (index, m) in cfg.marsh.iter().enumerate() {
-            m.validate()
-                .map_err(|source| RunError::Marsh { index, source })?;
-        }
-        for (index, h) in cfg.helical.iter().enumerate() {
-            h.validate()
-                .map_err(|source| RunError::Helical { index, source })?;
-        }
-        Ok(cfg)
+        crate::service::check::check(text).map_err(|problems| {
+            RunError::Invalid(
+                problems
+                    .iter()
+                    .map(ToString::to_string)
+                    .collect::<Vec<_>>()
+                    .join("\n"),
+            )
+        })
     }
 
     /// Build the stations at `now` (the helical ones build their duct tables
@@ -173,8 +195,103 @@ pub struct RunSummary {
     /// Frames the stations wanted sent while the bus was down (since the last
     /// return of the bus; logged when it returns).
     pub unsent_while_down: u64,
+    /// Bus state changes seen.
+    pub bus_events: u64,
     /// The transport's counters.
     pub bus: TransportStats,
+}
+
+/// One thing the station loop reports, in the order it happened. Borrowed:
+/// a sink that keeps it copies it.
+#[derive(Debug, Clone, Copy)]
+pub enum LoopEvent<'a> {
+    /// Waiting for the first frame on the bus (replay).
+    Waiting,
+    /// On the bus: the stations, and their clock's zero on the wall clock.
+    Ready {
+        /// Station names.
+        stations: &'a [String],
+        /// The clock zero, seconds since the Unix epoch.
+        epoch_unix_s: f64,
+    },
+    /// The CAN bus changed state (`down`, `bus_off`, `up`, …).
+    Bus {
+        /// Station clock, s.
+        t_s: f64,
+        /// The state's tag.
+        state: &'static str,
+    },
+    /// A Marsh-funnel cycle's measurement.
+    Cycle(&'a CycleRecord),
+    /// A helical interval's measurement.
+    Interval(&'a IntervalRecord),
+    /// A station went to its safe state.
+    Fault(&'a FaultRecord),
+    /// A station changed phase.
+    Phase {
+        /// Station clock, s.
+        t_s: f64,
+        /// The change.
+        change: &'a PhaseChange,
+    },
+    /// An operator command from the control channel was applied.
+    Control {
+        /// Station clock, s.
+        t_s: f64,
+        /// The station.
+        station: &'a str,
+        /// `start`, `stop` or `abort`.
+        action: &'static str,
+        /// Who asked (`http`, `shutdown`).
+        by: &'static str,
+    },
+}
+
+/// Where the loop's reports go: JSON lines on stdout ([`JsonLines`]) or the
+/// service ([`crate::service::sink::ServiceSink`]: store first, then HTTP,
+/// events, WITS0).
+pub trait Sink {
+    /// One report. An error stops the loop (after the safe state).
+    fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError>;
+    /// A frame the stations were given, at its station-clock time (live
+    /// readings for a status page). Default: ignored.
+    fn frame(&mut self, _now: Duration, _frame: &CanFrame) {}
+    /// Called about once a second from the loop with the stations' state
+    /// and the bus counters (the systemd watchdog, status, store retries).
+    /// Default: nothing.
+    fn tick(
+        &mut self,
+        _set: &StationSet,
+        _now: Duration,
+        _bus: TransportStats,
+    ) -> Result<(), RunError> {
+        Ok(())
+    }
+    /// How long the station-core call took that produced the measurement
+    /// reported next (its computations). Default: ignored.
+    fn computed(&mut self, _took: Duration) {}
+    /// Shutdown began: the stations go to their safe state next.
+    fn stopping(&mut self) {}
+}
+
+/// An operator command for one station, with the answer.
+#[derive(Debug)]
+pub struct Control {
+    /// Station name.
+    pub station: String,
+    /// What to do.
+    pub command: OperatorCommand,
+    /// `Ok` once applied, `Err` naming an unknown station.
+    pub reply: tokio::sync::oneshot::Sender<Result<(), String>>,
+}
+
+/// The tag of a command.
+pub fn action_name(cmd: OperatorCommand) -> &'static str {
+    match cmd {
+        OperatorCommand::Start => "start",
+        OperatorCommand::Stop => "stop",
+        OperatorCommand::Abort => "abort",
+    }
 }
 
 /// One line of `rheod run`'s output that is not a record.
@@ -182,15 +299,113 @@ pub struct RunSummary {
 struct EventLine<'a, T: Serialize> {
     event: &'static str,
     t_s: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    id: Option<i64>,
     #[serde(flatten)]
     body: &'a T,
 }
 
-fn write_json(out: &mut impl Write, value: &impl Serialize) -> Result<(), RunError> {
-    serde_json::to_writer(&mut *out, value).map_err(std::io::Error::from)?;
-    writeln!(out)?;
-    out.flush()?;
-    Ok(())
+/// The JSON-lines sink: one line per report on `W` (stdout), flushed.
+#[derive(Debug)]
+pub struct JsonLines<W: Write> {
+    out: W,
+    /// The store id of the next line, when a store committed it first.
+    pub next_id: Option<i64>,
+}
+
+impl<W: Write> JsonLines<W> {
+    /// Lines to `out`.
+    pub fn new(out: W) -> Self {
+        JsonLines { out, next_id: None }
+    }
+
+    /// The writer back.
+    pub fn into_inner(self) -> W {
+        self.out
+    }
+
+    /// A finished line, newline added, flushed.
+    pub(crate) fn write_raw(&mut self, line: &str) -> std::io::Result<()> {
+        self.out.write_all(line.as_bytes())?;
+        self.out.write_all(b"\n")?;
+        self.out.flush()
+    }
+
+    fn line(&mut self, value: &impl Serialize) -> Result<(), RunError> {
+        serde_json::to_writer(&mut self.out, value).map_err(std::io::Error::from)?;
+        writeln!(self.out)?;
+        self.out.flush()?;
+        Ok(())
+    }
+
+    fn event(
+        &mut self,
+        event: &'static str,
+        t_s: f64,
+        body: &impl Serialize,
+    ) -> Result<(), RunError> {
+        let id = self.next_id.take();
+        self.line(&EventLine {
+            event,
+            t_s,
+            id,
+            body,
+        })
+    }
+
+    fn record(&mut self, kind: &'static str, body: &impl Serialize) -> Result<(), RunError> {
+        #[derive(Serialize)]
+        struct Line<'a, B: Serialize> {
+            #[serde(skip_serializing_if = "Option::is_none")]
+            id: Option<i64>,
+            #[serde(flatten)]
+            line: crate::demo::DemoLine<'a, B, ()>,
+        }
+        let id = self.next_id.take();
+        self.line(&Line {
+            id,
+            line: crate::demo::DemoLine {
+                record: kind,
+                body,
+                truth: None::<()>,
+            },
+        })
+    }
+}
+
+impl<W: Write> Sink for JsonLines<W> {
+    fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError> {
+        match ev {
+            LoopEvent::Waiting => {
+                self.event("waiting", 0.0, &serde_json::json!({"for": "first frame"}))
+            }
+            LoopEvent::Ready {
+                stations,
+                epoch_unix_s,
+            } => self.event(
+                "ready",
+                0.0,
+                &serde_json::json!({"stations": stations, "epoch_unix_s": epoch_unix_s}),
+            ),
+            LoopEvent::Bus { t_s, state } => {
+                self.event("bus", t_s, &serde_json::json!({"state": state}))
+            }
+            LoopEvent::Cycle(r) => self.record("cycle", r),
+            LoopEvent::Interval(r) => self.record("interval", r),
+            LoopEvent::Fault(f) => self.event("fault", f.at_s, f),
+            LoopEvent::Phase { t_s, change } => self.event("phase", t_s, change),
+            LoopEvent::Control {
+                t_s,
+                station,
+                action,
+                by,
+            } => self.event(
+                "control",
+                t_s,
+                &serde_json::json!({"station": station, "action": action, "by": by}),
+            ),
+        }
+    }
 }
 
 /// How a run begins.
@@ -211,39 +426,30 @@ pub struct RunOptions {
     pub first_frame_lead: Duration,
 }
 
-/// A measurement line: `"record": kind` and the record's fields.
-fn write_record(
-    out: &mut impl Write,
-    kind: &'static str,
-    body: &impl Serialize,
-) -> Result<(), RunError> {
-    let line = crate::demo::DemoLine {
-        record: kind,
-        body,
-        truth: None::<()>,
-    };
-    write_json(out, &line)
+/// How often the loop calls [`Sink::tick`].
+pub const TICK: Duration = Duration::from_secs(1);
+
+async fn next_control(rx: &mut Option<tokio::sync::mpsc::Receiver<Control>>) -> Option<Control> {
+    match rx {
+        Some(r) => r.recv().await,
+        None => std::future::pending().await,
+    }
 }
 
-/// Drive `set` over `bus` until `shutdown` completes; JSON lines to `out`.
+/// Drive `set` over `bus` until `shutdown` completes, reporting to `sink`;
+/// operator commands arrive on `control` (none: only `opts.start`).
 pub async fn run_stations<T: Transport>(
     mut set: StationSet,
     mut bus: T,
     opts: RunOptions,
+    mut control: Option<tokio::sync::mpsc::Receiver<Control>>,
     shutdown: impl Future<Output = ()>,
-    out: &mut impl Write,
+    sink: &mut impl Sink,
 ) -> Result<RunSummary, RunError> {
     tokio::pin!(shutdown);
     let mut first = None;
     if opts.clock_from_first_frame {
-        write_json(
-            out,
-            &EventLine {
-                event: "waiting",
-                t_s: 0.0,
-                body: &serde_json::json!({"for": "first frame"}),
-            },
-        )?;
+        sink.emit(LoopEvent::Waiting)?;
         tokio::select! {
             () = &mut shutdown => return Ok(RunSummary { bus: bus.stats(), ..RunSummary::default() }),
             ev = async {
@@ -264,57 +470,57 @@ pub async fn run_stations<T: Transport>(
     let epoch = clock.epoch;
     let start = opts.start;
     let mut summary = RunSummary::default();
-    #[derive(Serialize)]
-    struct Ready {
-        stations: Vec<String>,
-        /// The stations' clock zero on the wall clock.
-        epoch_unix_s: f64,
-    }
-    let names = set
+    let names: Vec<String> = set
         .stations()
         .iter()
         .map(|s| s.name().to_string())
         .collect();
-    write_json(
-        out,
-        &EventLine {
-            event: "ready",
-            t_s: 0.0,
-            body: &Ready {
-                stations: names,
-                epoch_unix_s: clock
-                    .epoch_wall
-                    .duration_since(std::time::SystemTime::UNIX_EPOCH)
-                    .map_or(0.0, |d| d.as_secs_f64()),
-            },
-        },
-    )?;
+    sink.emit(LoopEvent::Ready {
+        stations: &names,
+        epoch_unix_s: clock
+            .epoch_wall
+            .duration_since(std::time::SystemTime::UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64()),
+    })?;
     if start {
         // At the clock's zero, where the original run of a replay started too.
         set.handle_command(Duration::ZERO, OperatorCommand::Start);
     }
     if let Some((f, at)) = first {
-        set.handle_frame(clock.frame_time(at), &f);
+        let t = clock.frame_time(at);
+        set.handle_frame(t, &f);
+        sink.frame(t, &f);
     }
-    drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
+    drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
+    let mut ticker = tokio::time::interval(TICK);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let deadline = set.poll_timeout().map(|d| epoch + d);
+        // How long the core call of this turn took (attributed to a
+        // measurement it produced).
+        let mut took = Duration::ZERO;
         tokio::select! {
             biased;
             () = &mut shutdown => {
                 tracing::info!("shutdown: every station to its safe state");
+                sink.stopping();
                 set.handle_command(clock.now(), OperatorCommand::Abort);
-                drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
+                drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
                 break;
             }
             ev = bus.recv() => match ev {
-                Ok(BusEvent::Frame(f, at)) => set.handle_frame(clock.frame_time(at), &f),
+                Ok(BusEvent::Frame(f, at)) => {
+                    let t = clock.frame_time(at);
+                    let c0 = std::time::Instant::now();
+                    set.handle_frame(t, &f);
+                    took = c0.elapsed();
+                    sink.frame(t, &f);
+                }
                 Ok(BusEvent::State(state)) => {
                     let t = clock.now();
                     tracing::warn!(state = state.tag(), "CAN bus state");
-                    #[derive(Serialize)]
-                    struct Bus { state: &'static str }
-                    write_json(out, &EventLine { event: "bus", t_s: t.as_secs_f64(), body: &Bus { state: state.tag() } })?;
+                    summary.bus_events += 1;
+                    sink.emit(LoopEvent::Bus { t_s: t.as_secs_f64(), state: state.tag() })?;
                     if state.is_lost() {
                         set.handle_bus_lost(t, state.tag());
                     } else if state.is_restored() {
@@ -333,9 +539,28 @@ pub async fn run_stations<T: Transport>(
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
-            () = sleep_until(deadline) => set.handle_timeout(clock.now()),
+            c = next_control(&mut control) => match c {
+                Some(c) => {
+                    let t = clock.now();
+                    let ok = set.handle_command_for(t, &c.station, c.command);
+                    if ok {
+                        tracing::info!(station = %c.station, action = action_name(c.command), "operator command");
+                        sink.emit(LoopEvent::Control { t_s: t.as_secs_f64(), station: &c.station, action: action_name(c.command), by: "http" })?;
+                    }
+                    // The asker may have gone; the command stands.
+                    let _ = c.reply.send(if ok { Ok(()) } else { Err(format!("no station {:?}", c.station)) });
+                }
+                None => control = None,
+            },
+            _ = ticker.tick() => sink.tick(&set, clock.now(), bus.stats())?,
+            () = sleep_until(deadline) => {
+                let c0 = std::time::Instant::now();
+                set.handle_timeout(clock.now());
+                took = c0.elapsed();
+            }
         }
-        drain(&mut set, &mut bus, clock.now(), out, &mut summary).await?;
+        sink.computed(took);
+        drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
     }
     summary.bus = bus.stats();
     Ok(summary)
@@ -391,12 +616,12 @@ async fn sleep_until(deadline: Option<Instant>) {
     }
 }
 
-/// Everything the cores want done: frames to the bus, lines to `out`.
+/// Everything the cores want done: frames to the bus, reports to the sink.
 async fn drain<T: Transport>(
     set: &mut StationSet,
     bus: &mut T,
     now: Duration,
-    out: &mut impl Write,
+    sink: &mut impl Sink,
     summary: &mut RunSummary,
 ) -> Result<(), RunError> {
     while let Some(o) = set.poll_output() {
@@ -408,33 +633,23 @@ async fn drain<T: Transport>(
             },
             Output::Record(r) => {
                 summary.records += 1;
-                write_record(out, "cycle", &*r)?;
+                sink.emit(LoopEvent::Cycle(&r))?;
             }
             Output::Interval(r) => {
                 summary.records += 1;
-                write_record(out, "interval", &*r)?;
+                sink.emit(LoopEvent::Interval(&r))?;
             }
             Output::Fault(f) => {
                 summary.faults += 1;
-                write_json(
-                    out,
-                    &EventLine {
-                        event: "fault",
-                        t_s: f.at_s,
-                        body: &f,
-                    },
-                )?;
+                tracing::warn!(station = %f.station, cause = %f.message, "fault: safe state");
+                sink.emit(LoopEvent::Fault(&f))?;
             }
             Output::Phase(p) => {
                 tracing::info!(station = %p.station, from = ?p.from, to = ?p.to, cycle = p.cycle, "phase");
-                write_json(
-                    out,
-                    &EventLine {
-                        event: "phase",
-                        t_s: now.as_secs_f64(),
-                        body: &p,
-                    },
-                )?;
+                sink.emit(LoopEvent::Phase {
+                    t_s: now.as_secs_f64(),
+                    change: &p,
+                })?;
             }
         }
     }
@@ -449,19 +664,17 @@ mod tests {
     fn config_errors_name_the_station_and_field() {
         let e = RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\ntube_diameter_m = 0.0\n")
             .unwrap_err();
-        assert!(e.to_string().contains("marsh station 0"), "{e}");
-        assert!(e.to_string().contains("tube_diameter_m"), "{e}");
+        assert!(e.to_string().contains("marsh[0].tube_diameter_m"), "{e}");
         let e = RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\ntube_diameter = 0.004\n")
             .unwrap_err();
         assert!(e.to_string().contains("unknown field"), "{e}");
         let e = RunConfig::parse("interface = \"vcan0\"\n").unwrap_err();
         assert!(e.to_string().contains("no station"), "{e}");
-        let e =
-            RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\nslot = 0\n[[marsh]]\nslot = 0\n")
-                .unwrap()
-                .stations(Duration::ZERO)
-                .unwrap_err();
-        assert!(e.to_string().contains("slot 0"), "{e}");
+        let e = RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nslot = 0\n[[marsh]]\nname = \"b\"\nslot = 0\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("marsh[1].slot: slot 0"), "{e}");
     }
 
     #[test]

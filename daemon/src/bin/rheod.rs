@@ -3,7 +3,7 @@
 
 use rheod::analyze;
 use rheod::demo::{self, DemoOptions};
-use rheod::run::{receive_filters, run_stations, RunConfig, RunOptions};
+use rheod::run::{receive_filters, RunConfig, RunOptions};
 use std::io::Write;
 use std::process::ExitCode;
 use transport::SocketCan;
@@ -18,6 +18,12 @@ usage:
       bus, for a recording replayed with canplayer (cut at the original run's first frame);
       --replay-lead is how long after the original's clock zero (its ready line's
       epoch_unix_s) that first frame was recorded.
+  rheod check-config [FILE]
+      Check a config (default /etc/rheod/rheod.toml): every problem with its key path.
+  rheod demo --http ADDR [--data-dir DIR] [--config FILE] [--scene NAME] [--helical-scene NAME]
+      The service against the simulated rig on an in-process bus (no CAN needed): the
+      same loop, store and endpoints as rheod run. Default config deploy/rheod-sim.toml
+      (built in), data in $TMPDIR/rheod-demo, scenes quick-oil and quick-helical.
   rheod decode --input LOG
       Decode a candump log (candump -l format) with the DBC's names: one JSON line per
       frame of slot 0 with every signal's physical value.
@@ -85,6 +91,89 @@ impl Flags {
     }
 }
 
+/// The config `rheod demo --http` runs when not given one.
+const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
+
+/// `rheod demo --http ADDR`: the service — the same loop, store and
+/// endpoints as `rheod run` — against the simulated rig on an in-process bus.
+fn service_demo(f: &Flags) -> Result<(), String> {
+    let mut cfg = match f.get("--config") {
+        Some(p) => RunConfig::load(std::path::Path::new(p)).map_err(|e| e.to_string())?,
+        None => RunConfig::parse(DEMO_CONFIG).map_err(|e| e.to_string())?,
+    };
+    cfg.http.bind = f.get("--http").unwrap_or("127.0.0.1:8080").to_string();
+    cfg.data_dir = Some(
+        f.get("--data-dir")
+            .map_or_else(|| std::env::temp_dir().join("rheod-demo"), Into::into),
+    );
+    let marsh_scene = device_sim::Scene::load(f.get("--scene").unwrap_or("quick-oil"))
+        .map_err(|e| e.to_string())?;
+    let helical_scene =
+        device_sim::Scene::load(f.get("--helical-scene").unwrap_or("quick-helical"))
+            .map_err(|e| e.to_string())?;
+    let set = cfg
+        .stations(std::time::Duration::ZERO)
+        .map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| format!("tokio runtime: {e}"))?;
+    rt.block_on(async {
+        let bus = transport::MemoryBus::new();
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let mut plants = Vec::new();
+        for s in set.stations() {
+            let scene = match s {
+                rheod::multi::AnyStation::Marsh(_) => &marsh_scene,
+                rheod::multi::AnyStation::Helical(_) => &helical_scene,
+            };
+            let plant = device_sim::Plant::new(scene, &[s.slot()]);
+            let ep = bus.endpoint(&[transport::Filter::slot(s.slot()), transport::Filter::NMT]);
+            let mut stop = stop_rx.clone();
+            plants.push(tokio::spawn(async move {
+                let _ = device_sim::live::run_plant(
+                    plant,
+                    ep,
+                    async move {
+                        let _ = stop.changed().await;
+                    },
+                    || {},
+                )
+                .await;
+            }));
+        }
+        let station_bus = bus.endpoint(&receive_filters(&set));
+        let data_dir = cfg.data_dir();
+        let summary = rheod::service::run_service(
+            &cfg,
+            set,
+            station_bus,
+            RunOptions {
+                start: cfg.start,
+                ..RunOptions::default()
+            },
+            transport::shutdown_signal(),
+            std::io::stdout(),
+            |addr| {
+                eprintln!(
+                    "rheod demo: http://{addr}/ (data in {})",
+                    data_dir.display()
+                )
+            },
+        )
+        .await?;
+        let _ = stop_tx.send(true);
+        for p in plants {
+            let _ = p.await;
+        }
+        eprintln!(
+            "rheod: stopped in the safe state; {} records, {} faults",
+            summary.records, summary.faults
+        );
+        Ok(())
+    })
+}
+
 fn run(args: &[String]) -> Result<(), String> {
     match args.first().map(String::as_str) {
         Some("run") => {
@@ -113,8 +202,8 @@ fn run(args: &[String]) -> Result<(), String> {
                 let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
                     .map_err(|e| e.to_string())?;
                 tracing::info!(interface = %cfg.interface, "on the bus");
-                let stdout = std::io::stdout();
-                let summary = run_stations(
+                let summary = rheod::service::run_service(
+                    &cfg,
                     set,
                     bus,
                     RunOptions {
@@ -123,7 +212,8 @@ fn run(args: &[String]) -> Result<(), String> {
                         first_frame_lead: std::time::Duration::from_secs_f64(lead_s),
                     },
                     transport::shutdown_signal(),
-                    &mut stdout.lock(),
+                    std::io::stdout(),
+                    |_| {},
                 )
                 .await
                 .map_err(|e| e.to_string())?;
@@ -160,6 +250,47 @@ fn run(args: &[String]) -> Result<(), String> {
             }
             out.flush().map_err(|e| e.to_string())?;
             Ok(())
+        }
+        Some("check-config") => {
+            let path = match &args[1..] {
+                [p] => p.as_str(),
+                [] => "/etc/rheod/rheod.toml",
+                _ => return Err("usage: rheod check-config [FILE]".into()),
+            };
+            let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
+            match rheod::service::check::check(&text) {
+                Ok(cfg) => {
+                    println!(
+                        "{path}: ok — interface {}, {} Marsh and {} helical station(s), HTTP {}, data in {}{}",
+                        cfg.interface,
+                        cfg.marsh.len(),
+                        cfg.helical.len(),
+                        cfg.http.bind,
+                        cfg.data_dir().display(),
+                        cfg.wits.as_ref().map_or(String::new(), |w| format!(", WITS0 on {} at {} Bd", w.port, w.baud)),
+                    );
+                    Ok(())
+                }
+                Err(problems) => {
+                    for p in &problems {
+                        eprintln!("{path}: {p}");
+                    }
+                    Err(format!("{path}: {} problem(s)", problems.len()))
+                }
+            }
+        }
+        Some("demo") if args.iter().any(|a| a == "--http") => {
+            let f = Flags::parse(
+                &args[1..],
+                &[
+                    "--http",
+                    "--data-dir",
+                    "--config",
+                    "--scene",
+                    "--helical-scene",
+                ],
+            )?;
+            service_demo(&f)
         }
         Some("demo") => {
             let f = Flags::parse(
