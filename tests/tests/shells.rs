@@ -6,7 +6,7 @@
 use device_sim::live::run_plant;
 use device_sim::{Plant, Scene};
 use protocol::StationSlot;
-use rheod::run::{receive_filters, run_stations, RunConfig};
+use rheod::run::{receive_filters, run_stations, JsonLines, RunConfig};
 use serde_json::Value;
 use std::cell::RefCell;
 use std::io::Write;
@@ -85,14 +85,16 @@ async fn wired<Fut: std::future::Future<Output = ()>>(
         clock_from_first_frame: false,
         first_frame_lead: Duration::ZERO,
     };
+    let mut sink = JsonLines::new(&mut out);
     let station = run_stations(
         set,
         station_end,
         opts,
+        None,
         async {
             let _ = station_stopped.await;
         },
-        &mut out,
+        &mut sink,
     );
     let plant = run_plant(
         plant,

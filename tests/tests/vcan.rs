@@ -99,9 +99,22 @@ fn write_config(dir: &Path, name: &str, marsh_only: bool, ifname: &str) -> PathB
     if marsh_only {
         text = text.split("[[helical]]").next().unwrap().to_string();
     }
-    let text = text.replace(
-        "interface = \"vcan0\"",
-        &format!("interface = \"{ifname}\""),
+    // Each config gets its own store and no HTTP listener: the tests run
+    // in parallel and would otherwise share a database and a port.
+    let data_dir = dir.join(format!("{name}.data"));
+    let text = text
+        .replace(
+            "interface = \"vcan0\"",
+            &format!("interface = \"{ifname}\""),
+        )
+        .replace(
+            "data_dir = \"/tmp/rheod-sim\"",
+            &format!("data_dir = \"{}\"", data_dir.display()),
+        )
+        .replace("bind = \"127.0.0.1:8080\"", "bind = \"off\"");
+    assert!(
+        text.contains("bind = \"off\"") && !text.contains("/tmp/rheod-sim"),
+        "deploy/rheod-sim.toml no longer has the data_dir/bind lines this test rewrites"
     );
     let path = dir.join(name);
     std::fs::write(&path, text).unwrap();
