@@ -189,18 +189,35 @@ pub trait Transport {
     fn stats(&self) -> TransportStats;
 }
 
-/// The shells' logging: `tracing` lines on stderr (journald takes them as
-/// they are), at the level `RUST_LOG` names (`error` … `trace`; default
-/// `warn`).
+/// The shells' logging: `tracing` lines on stderr, one line per event
+/// (journald takes them as they are; no colour codes unless stderr is a
+/// terminal), filtered by `RUST_LOG`: a level (`error` … `trace`), or
+/// `target=level` pairs with an optional default level, comma-separated
+/// (`warn,rheod=debug`). Default `warn`. A `RUST_LOG` that does not parse
+/// is reported on stderr and the default used.
 pub fn init_logging() {
-    let level = std::env::var("RUST_LOG")
-        .ok()
-        .and_then(|v| v.parse::<tracing::Level>().ok())
-        .unwrap_or(tracing::Level::WARN);
-    tracing_subscriber::fmt()
+    use std::io::IsTerminal;
+    use tracing_subscriber::prelude::*;
+    let default = || tracing_subscriber::filter::Targets::new().with_default(tracing::Level::WARN);
+    let (filter, bad) = match std::env::var("RUST_LOG") {
+        Ok(v) if !v.trim().is_empty() => match v.parse::<tracing_subscriber::filter::Targets>() {
+            Ok(f) => (f, None),
+            Err(e) => (
+                default(),
+                Some(format!("RUST_LOG={v:?} ignored ({e}); using warn")),
+            ),
+        },
+        _ => (default(), None),
+    };
+    let layer = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
-        .with_max_level(level)
+        .with_ansi(std::io::stderr().is_terminal());
+    tracing_subscriber::registry()
+        .with(layer.with_filter(filter))
         .init();
+    if let Some(msg) = bad {
+        tracing::warn!("{msg}");
+    }
 }
 
 /// The shells' stop condition: SIGTERM (systemd, `kill`) or SIGINT (Ctrl-C).

@@ -40,7 +40,7 @@ usage:
 ";
 
 fn main() -> ExitCode {
-    // RUST_LOG names one level (error, warn, info, debug, trace); default warn.
+    // RUST_LOG: a level or target=level pairs (warn,rheod=debug); default warn.
     transport::init_logging();
     let args: Vec<String> = std::env::args().skip(1).collect();
     match run(&args) {

@@ -1,0 +1,193 @@
+//! The service as a process: `rheod demo --http` (the same loop, store and
+//! endpoints as `rheod run`, against the simulated rig in-process) killed
+//! with SIGKILL at random moments and restarted on the same data directory.
+//!
+//! What must hold (issue 5): every entry the process reported (a stdout line
+//! with its store id) is in the store, byte for byte; no entry is there
+//! twice; ids keep increasing across restarts; and each restarted station
+//! begins from its safe state (idle), not from wherever the killed one was.
+
+mod common;
+
+use common::{bin, Proc};
+use rheod::service::store::{open_reader, query, Entry, Query};
+use serde_json::Value;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+/// xorshift64*: the kill moments, reproducible from the seed.
+struct Rng(u64);
+
+impl Rng {
+    fn next_f64(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn demo(dir: &Path) -> Proc {
+    let mut p = Proc::spawn(
+        "rheod demo",
+        Command::new(bin("rheod"))
+            .args(["demo", "--http", "127.0.0.1:0", "--data-dir"])
+            .arg(dir)
+            .env("RUST_LOG", "info"),
+    );
+    p.wait_for("ready", Duration::from_secs(120), |v| v["event"] == "ready");
+    p
+}
+
+/// The stdout lines that carry a store id, with the id.
+fn reported(p: &Proc) -> Vec<(i64, String)> {
+    p.lines
+        .lock()
+        .unwrap()
+        .iter()
+        .filter_map(|l| {
+            let v: Value = serde_json::from_str(l).ok()?;
+            Some((v["id"].as_i64()?, l.clone()))
+        })
+        .collect()
+}
+
+/// Wait until the reader thread has seen the end of a dead child's stdout.
+fn drain(p: &Proc) {
+    let mut n = usize::MAX;
+    for _ in 0..50 {
+        std::thread::sleep(Duration::from_millis(100));
+        let now = p.lines.lock().unwrap().len();
+        if now == n {
+            return;
+        }
+        n = now;
+    }
+}
+
+#[test]
+fn sigkill_at_random_moments_loses_nothing_duplicates_nothing_restarts_safe() {
+    let seed: u64 = std::env::var("RHEO_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20_261_214);
+    let mut rng = Rng(seed.max(1));
+    let dir = std::env::temp_dir().join(format!("rheod-sigkill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    const KILLS: usize = 5;
+    let mut runs: Vec<Vec<(i64, String)>> = Vec::new();
+    for round in 0..=KILLS {
+        let mut p = demo(&dir);
+        if round < KILLS {
+            // Anywhere in the first ~1½ quick-oil cycles (one is ~20 s).
+            let after_s = 0.2 + 24.0 * rng.next_f64();
+            std::thread::sleep(Duration::from_secs_f64(after_s));
+            p.child.kill().expect("SIGKILL");
+            let _ = p.child.wait();
+            drain(&p);
+            let last_phase = p
+                .json()
+                .into_iter()
+                .rev()
+                .find(|v| v["event"] == "phase" && v["station"] == "marsh-1")
+                .map(|v| v["to"].as_str().unwrap_or("?").to_string());
+            println!(
+                "service: SIGKILL {round} at {after_s:.2} s after ready, marsh-1 in {}, {} lines reported",
+                last_phase.as_deref().unwrap_or("-"),
+                reported(&p).len()
+            );
+        } else {
+            p.wait_for(
+                "a cycle after the restarts",
+                Duration::from_secs(120),
+                |v| v["record"] == "cycle",
+            );
+            assert!(p.stop("-TERM").success(), "SIGTERM ends cleanly");
+            drain(&p);
+            let phases: Vec<Value> = p
+                .json()
+                .into_iter()
+                .filter(|v| v["event"] == "phase")
+                .collect();
+            for station in ["marsh-1", "helical-1"] {
+                let last = phases.iter().rev().find(|v| v["station"] == station);
+                assert_eq!(
+                    last.map(|v| v["to"].clone()),
+                    Some(Value::from("idle")),
+                    "SIGTERM left {station} in its safe state"
+                );
+            }
+        }
+        runs.push(reported(&p));
+    }
+
+    let conn = open_reader(&dir).expect("the store is there");
+    let stored: Vec<Entry> = query(
+        &conn,
+        &Query {
+            limit: 1_000_000,
+            ..Query::default()
+        },
+    )
+    .unwrap();
+    let by_id: BTreeMap<i64, &Entry> = stored.iter().map(|e| (e.id, e)).collect();
+
+    // Every reported line is in the store, as it was reported.
+    let mut last_id = 0;
+    let mut seen = BTreeSet::new();
+    let mut n_reported = 0;
+    for (run, lines) in runs.iter().enumerate() {
+        for (id, line) in lines {
+            n_reported += 1;
+            assert!(seen.insert(*id), "id {id} reported twice");
+            assert!(
+                *id > last_id,
+                "ids increase across restarts: {id} after {last_id}"
+            );
+            last_id = *id;
+            let e = by_id.get(id).unwrap_or_else(|| {
+                panic!("run {run}: reported id {id} is not in the store: {line}")
+            });
+            let expected = format!("{{\"id\":{id},{}", &e.body[1..]);
+            assert_eq!(&expected, line, "run {run}: id {id} stored as reported");
+        }
+    }
+    // No entry twice.
+    let bodies: BTreeSet<&str> = stored.iter().map(|e| e.body.as_str()).collect();
+    assert_eq!(bodies.len(), stored.len(), "an entry is in the store twice");
+
+    // Each run (the restarted ones too) begins every station from idle.
+    let mut cycles = 0;
+    for (run, lines) in runs.iter().enumerate() {
+        let values: Vec<Value> = lines
+            .iter()
+            .map(|(_, l)| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(values[0]["event"], "ready", "run {run} starts with ready");
+        for station in ["marsh-1", "helical-1"] {
+            let first = values
+                .iter()
+                .find(|v| v["event"] == "phase" && v["station"] == station)
+                .unwrap_or_else(|| panic!("run {run}: no phase of {station}"));
+            assert_eq!(
+                first["from"], "idle",
+                "run {run}: {station} begins safe: {first}"
+            );
+            assert!(
+                first["at_s"].as_f64().unwrap() < 1.0,
+                "run {run}: {station} starts fresh at once: {first}"
+            );
+        }
+        cycles += values.iter().filter(|v| v["record"] == "cycle").count();
+    }
+    assert!(cycles >= 1, "at least the last run measured a cycle");
+    println!(
+        "service: seed {seed}: {KILLS} SIGKILLs, {n_reported} reported entries all in the store \
+         ({} stored, {} committed but not yet reported when killed), {cycles} cycles, none twice",
+        stored.len(),
+        stored.len() - n_reported
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
