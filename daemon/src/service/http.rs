@@ -55,7 +55,7 @@ pub struct AppState {
 /// The router.
 pub fn router(state: AppState) -> Router {
     Router::new()
-        .route("/", get(|| async { Html(PAGE) }))
+        .route("/", get(page))
         .route("/status", get(status))
         .route("/measurements", get(measurements))
         .route("/measurements.csv", get(measurements_csv))
@@ -157,6 +157,44 @@ async fn status(State(s): State<AppState>) -> Response {
     let ready = s.shared.ready.load(Ordering::SeqCst);
     let v = status_json(&s.shared.status(), ready, unix_now_s());
     json_response(StatusCode::OK, v)
+}
+
+/// Hours of measurements the page's plot shows (its `HOURS`).
+pub const PAGE_HOURS: f64 = 6.0;
+
+/// The page with its first state in it (`INITIAL`): the status and the
+/// plot's points, so that it shows at once, without waiting for its own
+/// requests. A store that cannot be read gives an empty plot, not an error.
+async fn page(State(s): State<AppState>) -> Response {
+    let now = unix_now_s();
+    let ready = s.shared.ready.load(Ordering::SeqCst);
+    let status = status_json(&s.shared.status(), ready, now);
+    let since = now - PAGE_HOURS * 3600.0;
+    let q = MeasurementsQuery {
+        station: None,
+        since: Some(since),
+        limit: Some(5000),
+        format: None,
+    };
+    let points: Vec<serde_json::Value> = match load(&s, &q).await {
+        Ok(entries) => entries
+            .iter()
+            .map(|e| {
+                let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
+                serde_json::json!({
+                    "unix_s": e.unix_s, "station": e.station,
+                    "density_kg_m3": v["density_kg_m3"], "viscosity_pa_s": v["viscosity_pa_s"],
+                    "apparent_viscosity_pa_s": v["apparent_viscosity_pa_s"],
+                })
+            })
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    // `</` would end the script element early.
+    let initial = serde_json::json!({"status": status, "points": points, "since": since})
+        .to_string()
+        .replace("</", "<\\/");
+    Html(PAGE.replacen("/*INITIAL*/null", &initial, 1)).into_response()
 }
 
 #[derive(Debug, serde::Deserialize)]

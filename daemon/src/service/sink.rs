@@ -247,6 +247,7 @@ impl<W: Write> ServiceSink<W> {
             last_tick_ms: AtomicU64::new((now * 1e3) as u64),
             data_dir: data_dir.to_path_buf(),
         });
+        seed_last_measurements(&store, &mut shared.status());
         let wits = wits.map(|cfg| (wits::spawn_writer(&cfg), cfg));
         let sink = ServiceSink {
             store,
@@ -381,6 +382,33 @@ impl<W: Write> ServiceSink<W> {
             kind: p.kind.to_string(),
             body: line,
         }));
+    }
+}
+
+/// Each station's last stored measurement (from before a restart), so the
+/// status page shows the last values at once. A store that cannot be read
+/// leaves them empty (logged); the loop does not depend on it.
+fn seed_last_measurements(store: &Store, st: &mut Status) {
+    for s in &mut st.stations {
+        let q = super::store::Query {
+            kinds: &["cycle", "interval"],
+            station: Some(&s.name),
+            since_unix_s: None,
+            after_id: None,
+            limit: 1,
+        };
+        match store.query(&q) {
+            Ok(mut v) => {
+                if let Some(e) = v.pop() {
+                    let value: serde_json::Value =
+                        serde_json::from_str(&e.body).unwrap_or_default();
+                    s.last_mud_report = MudReport::from_stored(&e.kind, &value, s.density_kg_m3);
+                    s.last_measurement = Some(value);
+                    s.last_measurement_unix_s = Some(e.unix_s);
+                }
+            }
+            Err(e) => tracing::warn!(station = %s.name, error = %e, "last measurement not read"),
+        }
     }
 }
 

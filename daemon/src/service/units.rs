@@ -87,6 +87,32 @@ impl MudReport {
         let law = r.consistency_m_pa_sn.zip(r.flow_behaviour_n);
         report(density_kg_m3, r.apparent_viscosity_pa_s, law)
     }
+
+    /// From a stored measurement line (`cycle` or `interval`), as
+    /// [`MudReport::from_cycle`] and [`MudReport::from_interval`] read the
+    /// records: the last values after a restart. `None` for other kinds.
+    pub fn from_stored(
+        kind: &str,
+        v: &serde_json::Value,
+        density_kg_m3: Option<f64>,
+    ) -> Option<MudReport> {
+        let f = |k: &str| v[k].as_f64();
+        match kind {
+            "cycle" => {
+                let law = match (f("consistency_k_pa_sn"), f("flow_behaviour_n")) {
+                    (Some(k), Some(n)) => Some((k, n)),
+                    _ => f("viscosity_pa_s").map(|mu| (mu, 1.0)),
+                };
+                Some(report(f("density_kg_m3"), f("viscosity_pa_s"), law))
+            }
+            "interval" => Some(report(
+                density_kg_m3,
+                f("apparent_viscosity_pa_s"),
+                f("consistency_m_pa_sn").zip(f("flow_behaviour_n")),
+            )),
+            _ => None,
+        }
+    }
 }
 
 #[cfg(test)]

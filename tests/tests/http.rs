@@ -1,0 +1,551 @@
+//! The HTTP endpoints of the running service, from outside: `rheod demo
+//! --http 127.0.0.1:0` (the same service as `rheod run`, against the
+//! simulated rig), asked with plain HTTP/1.1 over a socket, the metrics
+//! checked by Prometheus's own `promtool`, and the status page rendered by
+//! headless Chromium (a screenshot goes to the artefacts).
+//!
+//! `promtool` (Debian `prometheus`) and `chromium` are external tools: a
+//! test without them says `SKIPPED` and passes, unless
+//! `RHEO_REQUIRE_TOOLS=1` (set by `.ci/run`), where a missing tool fails.
+//! `RHEO_ARTEFACTS` is where the screenshot goes (default: the temp dir).
+
+mod common;
+
+use common::{bin, report, Proc};
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The control token of `deploy/rheod-sim.toml`, which the demo runs.
+const TOKEN: &str = "sim-rig-control-token";
+
+struct Demo {
+    proc: Proc,
+    addr: SocketAddr,
+    dir: PathBuf,
+}
+
+impl Drop for Demo {
+    fn drop(&mut self) {
+        let _ = self.proc.child.kill();
+        let _ = self.proc.child.wait();
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn demo(tag: &str) -> Demo {
+    let dir = std::env::temp_dir().join(format!("rheod-http-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut proc = Proc::spawn(
+        "rheod demo",
+        Command::new(bin("rheod"))
+            .args(["demo", "--http", "127.0.0.1:0", "--data-dir"])
+            .arg(&dir),
+    );
+    proc.wait_for("ready", Duration::from_secs(120), |v| v["event"] == "ready");
+    let t0 = Instant::now();
+    let addr = loop {
+        let err = proc.stderr.lock().unwrap().clone();
+        if let Some(a) = err
+            .split("http://")
+            .nth(1)
+            .and_then(|r| r.split('/').next())
+            .and_then(|a| a.parse().ok())
+        {
+            break a;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30), "no address: {err}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    Demo { proc, addr, dir }
+}
+
+struct Response {
+    code: u16,
+    headers: String,
+    body: String,
+}
+
+impl Response {
+    fn header(&self, name: &str) -> Option<String> {
+        self.headers.lines().find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.trim()
+                .eq_ignore_ascii_case(name)
+                .then(|| v.trim().to_string())
+        })
+    }
+
+    fn json(&self) -> Value {
+        serde_json::from_str(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.body))
+    }
+}
+
+/// One HTTP/1.1 request with `Connection: close`; the body de-chunked.
+fn request(addr: SocketAddr, method: &str, path: &str, headers: &[(&str, &str)]) -> Response {
+    let mut s = TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: 0\r\n"
+    );
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    s.write_all(req.as_bytes()).unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let text = String::from_utf8(raw).expect("UTF-8 response");
+    let (head, body) = text.split_once("\r\n\r\n").expect("a header block");
+    let (status, headers) = head.split_once("\r\n").unwrap_or((head, ""));
+    let code = status
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .expect("status");
+    let mut r = Response {
+        code,
+        headers: headers.to_string(),
+        body: body.to_string(),
+    };
+    if r.header("transfer-encoding")
+        .is_some_and(|t| t.contains("chunked"))
+    {
+        let mut out = String::new();
+        let mut rest = r.body.as_str();
+        while let Some((size, tail)) = rest.split_once("\r\n") {
+            let n = usize::from_str_radix(size.trim(), 16).expect("chunk size");
+            if n == 0 {
+                break;
+            }
+            out.push_str(&tail[..n]);
+            rest = &tail[n + 2..];
+        }
+        r.body = out;
+    }
+    r
+}
+
+fn get(addr: SocketAddr, path: &str) -> Response {
+    request(addr, "GET", path, &[])
+}
+
+/// Whether the external `tool` can run; `None` (after saying so) to skip.
+fn tool(name: &str, version_arg: &str) -> Option<()> {
+    let ok = Command::new(name)
+        .arg(version_arg)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if ok {
+        return Some(());
+    }
+    if std::env::var("RHEO_REQUIRE_TOOLS").is_ok_and(|v| v == "1") {
+        panic!("{name} is required (RHEO_REQUIRE_TOOLS=1) but does not run");
+    }
+    report(&format!("http: {name} not installed: that check SKIPPED"));
+    None
+}
+
+fn station<'a>(status: &'a Value, name: &str) -> &'a Value {
+    status["stations"]
+        .as_array()
+        .and_then(|a| a.iter().find(|s| s["name"] == name))
+        .unwrap_or_else(|| panic!("no {name} in {status}"))
+}
+
+/// Poll `/status` until `pred` holds.
+fn wait_status(
+    addr: SocketAddr,
+    what: &str,
+    limit: Duration,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let st = get(addr, "/status").json();
+        if pred(&st) {
+            return st;
+        }
+        assert!(t0.elapsed() < limit, "no {what} within {limit:?}: {st}");
+        std::thread::sleep(Duration::from_millis(300));
+    }
+}
+
+/// Collect `/events` (server-sent events) on a thread: `(event, id, data)`.
+fn subscribe(addr: SocketAddr) -> std::sync::mpsc::Receiver<(String, i64, String)> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let mut s = TcpStream::connect(addr).expect("connect");
+    s.write_all(
+        format!("GET /events HTTP/1.1\r\nHost: {addr}\r\nAccept: text/event-stream\r\n\r\n")
+            .as_bytes(),
+    )
+    .unwrap();
+    std::thread::spawn(move || {
+        let (mut event, mut id) = (String::new(), 0);
+        for line in BufReader::new(s).lines().map_while(Result::ok) {
+            // Chunk-size lines and blank lines carry no field.
+            if let Some(e) = line.strip_prefix("event: ").or(line.strip_prefix("event:")) {
+                event = e.to_string();
+            } else if let Some(i) = line.strip_prefix("id: ").or(line.strip_prefix("id:")) {
+                id = i.trim().parse().unwrap_or(0);
+            } else if let Some(d) = line.strip_prefix("data: ").or(line.strip_prefix("data:")) {
+                if tx.send((event.clone(), id, d.to_string())).is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    rx
+}
+
+#[test]
+fn the_endpoints_of_a_cycling_station() {
+    let d = demo("endpoints");
+    let addr = d.addr;
+    let events = subscribe(addr);
+
+    assert_eq!(get(addr, "/healthz").code, 200);
+    assert_eq!(get(addr, "/readyz").code, 200);
+
+    // Both stations measure; /status has what the issue lists.
+    let st = wait_status(
+        addr,
+        "a measurement of each station",
+        Duration::from_secs(120),
+        |st| {
+            ["marsh-1", "helical-1"]
+                .iter()
+                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
+        },
+    );
+    for name in ["marsh-1", "helical-1"] {
+        let s = station(&st, name);
+        assert!(s["phase"].is_string(), "{s}");
+        assert!(
+            s["time_in_phase_s"].as_f64().is_some_and(|t| t >= 0.0),
+            "{s}"
+        );
+        assert!(
+            s["active_faults"].as_array().is_some_and(Vec::is_empty),
+            "{s}"
+        );
+        assert!(s["last_measurement"].is_object(), "{s}");
+        assert!(s["last_measurement_age_s"].as_f64().is_some(), "{s}");
+        let readings = s["readings"].as_object().expect("readings");
+        assert!(!readings.is_empty(), "{s}");
+        for (tag, r) in readings {
+            assert!(r["age_s"].as_f64().is_some_and(|a| a < 30.0), "{tag}: {r}");
+        }
+        assert!(
+            s["last_mud_report"]["apparent_viscosity_cp"]
+                .as_f64()
+                .is_some(),
+            "{s}"
+        );
+    }
+    // The Marsh station's instruments by their Fig. 2.1 numbers.
+    let marsh = station(&st, "marsh-1");
+    for tag in ["PG11", "FM9", "LT14", "EV6", "CP12"] {
+        assert!(marsh["readings"].get(tag).is_some(), "{tag} in {marsh}");
+    }
+    let phase_before = marsh["phase"].clone();
+    let t_before = marsh["time_in_phase_s"].as_f64().unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    let marsh_now = station(&get(addr, "/status").json(), "marsh-1").clone();
+    assert!(
+        marsh_now["phase"] != phase_before
+            || marsh_now["time_in_phase_s"].as_f64().unwrap() > t_before + 2.0,
+        "the station cycles: {phase_before} {t_before} → {marsh_now}"
+    );
+
+    // Measurements as JSON, filtered, and as CSV two ways.
+    let m = get(addr, "/measurements?station=marsh-1&limit=5");
+    assert_eq!(m.code, 200);
+    let arr = m.json();
+    let arr = arr.as_array().expect("an array");
+    assert!(!arr.is_empty());
+    for r in arr {
+        assert_eq!(r["station"], "marsh-1");
+        assert_eq!(r["record"], "cycle");
+        assert!(
+            r["viscosity_pa_s"]
+                .as_f64()
+                .is_some_and(|v| (v - 0.02).abs() < 0.002),
+            "{r}"
+        );
+    }
+    let future = get(addr, "/measurements?since=4102444800");
+    assert_eq!(future.json(), serde_json::json!([]));
+    let csv = request(
+        addr,
+        "GET",
+        "/measurements?limit=50",
+        &[("Accept", "text/csv")],
+    );
+    assert_eq!(csv.code, 200);
+    assert!(csv
+        .header("content-type")
+        .is_some_and(|c| c.starts_with("text/csv")));
+    let csv2 = get(addr, "/measurements.csv?limit=50");
+    let header = "id,time_utc,unix_s,station,kind,viscosity_pa_s";
+    assert!(
+        csv.body.starts_with(header) && csv2.body.starts_with(header),
+        "{}",
+        csv.body
+    );
+    let rows = csv.body.lines().count() - 1;
+    assert!(rows >= 2, "{}", csv.body);
+    for bad in [
+        "/measurements?limit=0",
+        "/measurements?since=soon",
+        "/measurements?format=xml",
+        "/measurements?colour=red",
+    ] {
+        let r = get(addr, bad);
+        assert_eq!(r.code, 400, "{bad}: {} {}", r.code, r.body);
+    }
+
+    // Metrics, checked by Prometheus's own linter.
+    let metrics = get(addr, "/metrics");
+    assert_eq!(metrics.code, 200);
+    assert!(metrics
+        .header("content-type")
+        .is_some_and(|c| c.starts_with("text/plain")));
+    for family in [
+        "rheod_measurements_total",
+        "rheod_faults_total",
+        "rheod_compute_seconds",
+        "rheod_reading",
+        "rheod_bus_",
+    ] {
+        assert!(metrics.body.contains(family), "{family} in /metrics");
+    }
+    assert!(
+        metrics.body.lines().any(
+            |l| l.starts_with("rheod_measurements_total{station=\"marsh-1\"") && !l.ends_with(" 0")
+        ),
+        "{}",
+        metrics.body
+    );
+    if tool("promtool", "--version").is_some() {
+        let mut p = Command::new("promtool")
+            .args(["check", "metrics"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        p.stdin
+            .take()
+            .unwrap()
+            .write_all(metrics.body.as_bytes())
+            .unwrap();
+        let out = p.wait_with_output().unwrap();
+        let said = format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            out.status.success() && said.trim().is_empty(),
+            "promtool check metrics: {said}"
+        );
+        println!(
+            "http: promtool check metrics: clean ({} lines)",
+            metrics.body.lines().count()
+        );
+    }
+
+    // Control: refused without the token, applied and stored with it.
+    let path = "/stations/marsh-1/abort";
+    assert_eq!(request(addr, "POST", path, &[]).code, 401);
+    let wrong = request(
+        addr,
+        "POST",
+        path,
+        &[("Authorization", "Bearer not-the-token-at-all")],
+    );
+    assert_eq!(wrong.code, 401);
+    assert!(wrong.header("www-authenticate").is_some());
+    let bearer = format!("Bearer {TOKEN}");
+    let auth = [("Authorization", bearer.as_str())];
+    assert_eq!(
+        request(addr, "POST", "/stations/nope/abort", &auth).code,
+        404
+    );
+    assert_eq!(
+        request(addr, "POST", "/stations/marsh-1/explode", &auth).code,
+        404
+    );
+    let ok = request(addr, "POST", path, &auth);
+    assert_eq!(ok.code, 200, "{}", ok.body);
+    wait_status(
+        addr,
+        "marsh-1 idle after abort",
+        Duration::from_secs(10),
+        |st| station(st, "marsh-1")["phase"] == "idle",
+    );
+    let ok = request(addr, "POST", "/stations/marsh-1/start", &auth);
+    assert_eq!(ok.code, 200, "{}", ok.body);
+    wait_status(
+        addr,
+        "marsh-1 cycling again",
+        Duration::from_secs(10),
+        |st| station(st, "marsh-1")["phase"] != "idle",
+    );
+
+    // The events stream saw phases, measurements and the two control actions.
+    let t0 = Instant::now();
+    let mut seen: Vec<(String, i64, String)> = Vec::new();
+    while t0.elapsed() < Duration::from_secs(10) {
+        match events.recv_timeout(Duration::from_millis(200)) {
+            Ok(e) => seen.push(e),
+            Err(_) if seen.iter().filter(|e| e.0 == "control").count() >= 2 => break,
+            Err(_) => {}
+        }
+    }
+    let kinds = |k: &str| seen.iter().filter(|e| e.0 == k).count();
+    assert!(
+        kinds("phase") >= 3 && kinds("cycle") >= 1 && kinds("interval") >= 1,
+        "{seen:?}"
+    );
+    let controls: Vec<Value> = seen
+        .iter()
+        .filter(|e| e.0 == "control")
+        .map(|e| serde_json::from_str(&e.2).unwrap())
+        .collect();
+    assert_eq!(controls.len(), 2, "{seen:?}");
+    assert_eq!(controls[0]["action"], "abort");
+    assert_eq!(controls[0]["by"], "http");
+    assert_eq!(controls[1]["action"], "start");
+    assert!(
+        seen.windows(2).all(|w| w[0].1 < w[1].1),
+        "event ids increase"
+    );
+    // The control actions are in the store, under the ids the stream gave.
+    let conn = rheod::service::store::open_reader(&d.dir).unwrap();
+    let stored = rheod::service::store::query(
+        &conn,
+        &rheod::service::store::Query {
+            kinds: &["control"],
+            limit: 10,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let ids: Vec<i64> = seen
+        .iter()
+        .filter(|e| e.0 == "control")
+        .map(|e| e.1)
+        .collect();
+    assert_eq!(stored.iter().map(|e| e.id).collect::<Vec<_>>(), ids);
+    println!(
+        "http: {} events over SSE ({} phase, {} cycle, {} interval, 2 control), {rows} CSV rows",
+        seen.len(),
+        kinds("phase"),
+        kinds("cycle"),
+        kinds("interval")
+    );
+}
+
+#[test]
+fn the_status_page_renders_in_headless_chromium() {
+    if tool("chromium", "--version").is_none() {
+        return;
+    }
+    let d = demo("page");
+    let addr = d.addr;
+    wait_status(
+        addr,
+        "a measurement of each station",
+        Duration::from_secs(120),
+        |st| {
+            ["marsh-1", "helical-1"]
+                .iter()
+                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
+        },
+    );
+    let page = get(addr, "/");
+    assert_eq!(page.code, 200);
+    assert!(page
+        .header("content-type")
+        .is_some_and(|c| c.starts_with("text/html")));
+    let artefacts = std::env::var("RHEO_ARTEFACTS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| std::env::temp_dir().join("rheo-artefacts"));
+    std::fs::create_dir_all(&artefacts).unwrap();
+    let shot = artefacts.join("status-page.png");
+    let _ = std::fs::remove_file(&shot);
+    let url = format!("http://{addr}/");
+    // --timeout: the page keeps an event stream open, so "loaded" never
+    // comes; give its scripts 5 s to fetch /status and /measurements.
+    let chromium = |extra: &[&str]| {
+        let out = Command::new("chromium")
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-dev-shm-usage",
+                "--no-first-run",
+                "--disable-background-networking",
+                "--hide-scrollbars",
+                "--window-size=1280,760",
+                "--timeout=5000",
+            ])
+            .args(extra)
+            .arg(&url)
+            .output()
+            .expect("chromium runs");
+        assert!(
+            out.status.success(),
+            "chromium: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let dom = chromium(&["--dump-dom"]);
+    // What the scripts filled in, not the template: the station cards with
+    // their phase, and values in the mud engineer's units.
+    let status = get(addr, "/status").json();
+    for name in ["marsh-1", "helical-1"] {
+        assert!(
+            dom.contains(&format!("data-station=\"{name}\"")),
+            "card of {name}"
+        );
+        assert!(
+            dom.contains(&format!("id=\"phase-{name}\"")),
+            "phase of {name}"
+        );
+    }
+    let ppg = station(&status, "marsh-1")["last_mud_report"]["density_ppg"]
+        .as_f64()
+        .expect("marsh density");
+    assert!(
+        dom.contains(&format!("{ppg:.2} ppg")),
+        "mud weight {ppg:.2} ppg on the page"
+    );
+    for unit in ["cP", "lbf/100 ft²", "s/qt", "θ600 / θ300", "PV", "YP"] {
+        assert!(dom.contains(unit), "{unit} on the page");
+    }
+    assert!(dom.contains("<path d=\"M"), "the plot has a line");
+    chromium(&[&format!("--screenshot={}", shot.display())]);
+    let png = std::fs::read(&shot).expect("a screenshot");
+    assert!(
+        png.starts_with(b"\x89PNG") && png.len() > 10_000,
+        "{} bytes",
+        png.len()
+    );
+    println!(
+        "http: status page rendered by {}; screenshot {}",
+        {
+            let v = Command::new("chromium").arg("--version").output().unwrap();
+            String::from_utf8_lossy(&v.stdout).trim().to_string()
+        },
+        shot.display()
+    );
+}
