@@ -191,3 +191,107 @@ fn sigkill_at_random_moments_loses_nothing_duplicates_nothing_restarts_safe() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// systemd's side of `Type=notify`, played by the test: a datagram socket
+/// as `$NOTIFY_SOCKET` and a watchdog period in `$WATCHDOG_USEC`. The
+/// service must say `READY=1` once up, `WATCHDOG=1` at least every half
+/// period, `STATUS=` with the stations' phases, and `STOPPING=1` on SIGTERM;
+/// its logs (`RUST_LOG=info`) are one plain line per event.
+#[test]
+fn systemd_hears_ready_watchdog_status_and_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    use std::time::Instant;
+    let dir = std::env::temp_dir().join(format!("rheod-notify-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let sock_path = dir.join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let watchdog_s = 4.0;
+    let mut p = Proc::spawn(
+        "rheod demo",
+        Command::new(bin("rheod"))
+            .args(["demo", "--http", "127.0.0.1:0", "--data-dir"])
+            .arg(dir.join("data"))
+            .env("NOTIFY_SOCKET", &sock_path)
+            .env("WATCHDOG_USEC", format!("{}", (watchdog_s * 1e6) as u64))
+            .env("RUST_LOG", "info"),
+    );
+    let t0 = Instant::now();
+    let mut got: Vec<(f64, String)> = Vec::new();
+    let mut buf = [0u8; 4096];
+    let mut stopped_at = None;
+    while t0.elapsed() < Duration::from_secs(60) {
+        if let Ok(n) = sock.recv(&mut buf) {
+            got.push((
+                t0.elapsed().as_secs_f64(),
+                String::from_utf8_lossy(&buf[..n]).into_owned(),
+            ));
+        }
+        let pings = got.iter().filter(|g| g.1 == "WATCHDOG=1").count();
+        if stopped_at.is_none() && pings >= 5 {
+            p.signal("-TERM");
+            stopped_at = Some(t0.elapsed().as_secs_f64());
+        }
+        if got.iter().any(|g| g.1.contains("STOPPING=1")) {
+            break;
+        }
+    }
+    let status = p.stop("-TERM");
+    assert!(status.success(), "{status}");
+    let ready = got
+        .iter()
+        .position(|g| g.1.starts_with("READY=1"))
+        .unwrap_or_else(|| panic!("no READY=1: {got:?}"));
+    assert_eq!(ready, 0, "READY=1 comes first: {got:?}");
+    assert!(
+        got[ready].1.contains("STATUS=marsh-1: "),
+        "{}",
+        got[ready].1
+    );
+    let pings: Vec<f64> = got
+        .iter()
+        .filter(|g| g.1 == "WATCHDOG=1")
+        .map(|g| g.0)
+        .collect();
+    assert!(pings.len() >= 5, "{got:?}");
+    for w in pings.windows(2) {
+        let gap = w[1] - w[0];
+        assert!(
+            gap <= watchdog_s / 2.0 + 0.25 && gap >= 0.5,
+            "watchdog pings {gap:.2} s apart (half the period is {} s): {pings:?}",
+            watchdog_s / 2.0
+        );
+    }
+    let statuses: Vec<&str> = got
+        .iter()
+        .filter_map(|g| g.1.strip_prefix("STATUS="))
+        .collect();
+    assert!(
+        statuses
+            .iter()
+            .any(|s| s.contains("marsh-1: fill") && s.contains("helical-1: ")),
+        "STATUS follows the phases: {statuses:?}"
+    );
+    assert!(
+        got.iter().any(|g| g.1.contains("STOPPING=1")),
+        "STOPPING=1 after SIGTERM at {stopped_at:?}: {got:?}"
+    );
+    // The logs: one line per event, a level on each, no colour codes.
+    let err = p.stderr.lock().unwrap().clone();
+    let log_lines: Vec<&str> = err.lines().filter(|l| l.contains(" INFO ")).collect();
+    assert!(log_lines.len() >= 2, "{err}");
+    assert!(
+        !err.contains('\u{1b}'),
+        "no ANSI codes for journald: {err:?}"
+    );
+    println!(
+        "service: sd_notify: READY=1, {} watchdog pings (period {watchdog_s} s, max gap {:.2} s), {} STATUS updates, STOPPING=1; {} INFO log lines",
+        pings.len(),
+        pings.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max),
+        statuses.len(),
+        log_lines.len()
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

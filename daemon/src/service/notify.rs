@@ -73,13 +73,18 @@ impl Notifier {
         self.last_status = status.to_string();
     }
 
-    /// From the main loop: `WATCHDOG=1` when half the period has passed,
-    /// and `STATUS=` when it changed.
+    /// From the main loop (every [`crate::run::TICK`]): `WATCHDOG=1` so
+    /// that no two pings are further apart than half of systemd's period
+    /// (a ping up to 1.5 ticks early rather than one tick late), and `STATUS=`
+    /// when it changed.
     pub fn tick(&mut self, now: Instant, status: &str) {
         if let Some(every) = self.watchdog_every {
+            // Ticks are a TICK apart give or take scheduling: half a tick
+            // of slack so that a tick a hair early still pings.
+            let due = every.saturating_sub(crate::run::TICK * 3 / 2);
             if self
                 .last_watchdog
-                .is_none_or(|t| now.duration_since(t) >= every)
+                .is_none_or(|t| now.duration_since(t) >= due)
             {
                 self.send("WATCHDOG=1");
                 self.last_watchdog = Some(now);
