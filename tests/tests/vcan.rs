@@ -472,3 +472,142 @@ fn interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly() {
     assert_eq!(phases[i + 2], "rest", "{phases:?}");
     assert!(daemon.stop("-TERM").success());
 }
+
+/// SIGKILL rheod while the tank is pressurised (compressor CP12 on, EV13
+/// open) with device-sim still running, and start it again at once, within
+/// the nodes' 3 s command watchdog: the restarted rheod's first command to
+/// every actuator (candump's record) is its safe state, before any cycle
+/// command; the restarted run starts its first cycle from rest; and the
+/// store holds every entry the killed process reported.
+#[test]
+fn sigkill_while_pressurised_then_restart_commands_safe_first() {
+    use protocol::{CanFrame, Command as Cmd, Component, Message, ValveCommand};
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) = vcan_or_skip("sigkill_while_pressurised_then_restart_commands_safe_first")
+    else {
+        return;
+    };
+    let dir = artefacts();
+    let config = write_config(&dir, "rheod-kill.toml", true, &ifname);
+    let data_dir = dir.join("rheod-kill.toml.data");
+    let _ = std::fs::remove_dir_all(&data_dir);
+    let _rig = device_sim("quick-oil", 0, &ifname);
+    let mut dump = candump(&dir, &ifname);
+    let mut first = rheod(&config);
+    first.wait_for("pressurise", Duration::from_secs(120), |v| {
+        v["event"] == "phase" && v["to"] == "pressurise"
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    first.child.kill().expect("SIGKILL");
+    let _ = first.child.wait();
+    let restarted_at = unix_s(SystemTime::now());
+    std::thread::sleep(Duration::from_millis(300));
+    let reported_before: Vec<(i64, String)> = first
+        .lines
+        .lock()
+        .unwrap()
+        .iter()
+        .filter_map(|l| {
+            let v: Value = serde_json::from_str(l).ok()?;
+            Some((v["id"].as_i64()?, l.clone()))
+        })
+        .collect();
+    println!("vcan: SIGKILL rheod while pressurised; restarting");
+    let mut second = rheod(&config);
+    let phase = second.wait_for("the first phase", Duration::from_secs(30), |v| {
+        v["event"] == "phase"
+    });
+    assert_eq!(phase["from"], "idle", "{phase}");
+    assert_eq!(phase["to"], "rest", "{phase}");
+    second.wait_for("fill after the restart", Duration::from_secs(60), |v| {
+        v["event"] == "phase" && v["to"] == "fill"
+    });
+    let outcome = second.wait_for("the first cycle's end", Duration::from_secs(90), |v| {
+        v["record"] == "cycle" || v["event"] == "fault"
+    });
+    println!("vcan: first outcome after the restart: {outcome}");
+    // The killed run left mud in the tank: the first cycle finds level 17
+    // wet at once and says so without numbers; its return empties the
+    // tank, and the next cycle is clean — no operator needed.
+    assert_eq!(outcome["record"], "cycle", "not a fault: {outcome}");
+    let flags = outcome["flags"].as_array().cloned().unwrap_or_default();
+    if !flags.is_empty() {
+        assert!(
+            flags.contains(&Value::from("fill_ended_early")),
+            "{outcome}"
+        );
+        assert!(
+            outcome["viscosity_pa_s"].is_null(),
+            "no number from it: {outcome}"
+        );
+        let clean = second.wait_for("the next cycle", Duration::from_secs(90), |v| {
+            v["record"] == "cycle" && v["cycle"] == 2
+        });
+        assert_eq!(clean["flags"], serde_json::json!([]), "{clean}");
+        println!(
+            "vcan: the cycle after that is clean: viscosity {} Pa·s",
+            clean["viscosity_pa_s"]
+        );
+    }
+    assert!(second.stop("-TERM").success());
+    dump.stop("-INT");
+
+    // Every command the restarted process sent, in order.
+    let text = std::fs::read_to_string(candump_file(&dir)).unwrap();
+    let log = protocol::candump::parse_log(&text).expect("candump log");
+    let commands: Vec<(Component, Cmd)> = log
+        .iter()
+        .filter(|r| r.timestamp.as_secs_f64() > restarted_at)
+        .filter_map(|r| match Message::decode(&r.frame as &CanFrame) {
+            Ok(Message::Command { node, command }) => Some((node.component, command)),
+            _ => None,
+        })
+        .collect();
+    let safe = |c: Component| -> Cmd {
+        match c {
+            Component::Compressor12 => Cmd::Compressor { run: false },
+            Component::DeflationValve16 => Cmd::Valve(ValveCommand::Open),
+            _ => Cmd::Valve(ValveCommand::Close),
+        }
+    };
+    for c in [
+        Component::ValveEv6,
+        Component::ValveEv10,
+        Component::ValveEv13,
+        Component::DeflationValve16,
+        Component::ValveEv21,
+        Component::Compressor12,
+    ] {
+        let first_cmd = commands
+            .iter()
+            .find(|(k, _)| *k == c)
+            .unwrap_or_else(|| panic!("no command to {c:?} after the restart: {commands:?}"));
+        assert_eq!(
+            first_cmd.1,
+            safe(c),
+            "the restarted rheod's first command to {c:?}"
+        );
+    }
+    // The killed process's reports are in the store as it reported them.
+    let conn = rheod::service::store::open_reader(&data_dir).unwrap();
+    let stored = rheod::service::store::query(
+        &conn,
+        &rheod::service::store::Query {
+            limit: 100_000,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    for (id, line) in &reported_before {
+        let e = stored
+            .iter()
+            .find(|e| e.id == *id)
+            .unwrap_or_else(|| panic!("reported id {id} not stored"));
+        assert_eq!(&format!("{{\"id\":{id},{}", &e.body[1..]), line);
+    }
+    println!(
+        "vcan: restart after SIGKILL: first commands to EV6 EV10 EV13 DV16 EV21 CP12 all safe ({} commands seen); {} reported entries of the killed run all stored",
+        commands.len(),
+        reported_before.len()
+    );
+}
