@@ -324,6 +324,11 @@ impl<W: Write> JsonLines<W> {
         self.out
     }
 
+    /// The writer.
+    pub fn out_ref(&self) -> &W {
+        &self.out
+    }
+
     /// A finished line, newline added, flushed.
     pub(crate) fn write_raw(&mut self, line: &str) -> std::io::Result<()> {
         self.out.write_all(line.as_bytes())?;

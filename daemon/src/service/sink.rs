@@ -587,3 +587,104 @@ impl<W: Write> Sink for ServiceSink<W> {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{PhaseChange, PhaseName};
+    use crate::service::StoreConfig;
+
+    fn marsh_only() -> StationSet {
+        crate::run::RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"marsh-1\"\nslot = 0\n",
+        )
+        .unwrap()
+        .stations(Duration::ZERO)
+        .unwrap()
+    }
+
+    fn phase(to: PhaseName, at_s: f64) -> PhaseChange {
+        PhaseChange {
+            station: "marsh-1".into(),
+            at_s,
+            from: PhaseName::Idle,
+            to,
+            cycle: 1,
+        }
+    }
+
+    #[test]
+    fn a_full_disk_holds_the_reports_in_order_until_it_writes_again() {
+        let dir = std::env::temp_dir().join(format!("rheod-sink-full-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let set = marsh_only();
+        let full = StoreConfig {
+            min_free_bytes: u64::MAX,
+            ..StoreConfig::default()
+        };
+        let store = Store::open(&dir, &full).unwrap();
+        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, Vec::<u8>::new(), None);
+        let changes = [
+            phase(PhaseName::Rest, 1.0),
+            phase(PhaseName::Fill, 2.0),
+            phase(PhaseName::Weigh, 3.0),
+        ];
+        for (i, c) in changes.iter().enumerate() {
+            sink.emit(LoopEvent::Phase {
+                t_s: i as f64,
+                change: c,
+            })
+            .expect("a full disk is not an error of the loop");
+        }
+        {
+            let st = shared.status();
+            assert!(
+                st.store_fault
+                    .as_deref()
+                    .is_some_and(|f| f.contains("full")),
+                "{:?}",
+                st.store_fault
+            );
+            assert_eq!(st.store_pending, 3);
+            assert_eq!(st.store_entries, 0);
+        }
+        let out = String::from_utf8(sink.lines.out_ref().clone()).unwrap();
+        assert_eq!(
+            out.lines().count(),
+            1,
+            "only the store fault is reported: {out}"
+        );
+        assert!(
+            out.contains("\"event\":\"store\"") && out.contains("\"full\":true"),
+            "{out}"
+        );
+
+        // Space again: the next tick commits them, in order, and reports them.
+        sink.store.set_min_free_bytes(0);
+        sink.tick(&set, Duration::from_secs(5), TransportStats::default())
+            .unwrap();
+        let out = String::from_utf8(sink.lines.out_ref().clone()).unwrap();
+        let reported: Vec<serde_json::Value> = out
+            .lines()
+            .skip(1)
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        let tos: Vec<&str> = reported.iter().map(|v| v["to"].as_str().unwrap()).collect();
+        assert_eq!(tos, ["rest", "fill", "weigh"]);
+        let ids: Vec<i64> = reported.iter().map(|v| v["id"].as_i64().unwrap()).collect();
+        assert_eq!(ids, [1, 2, 3]);
+        let st = shared.status();
+        assert_eq!((st.store_pending, st.store_entries), (0, 3));
+        assert!(st.store_fault.is_none());
+        drop(st);
+        let stored = sink
+            .store
+            .query(&super::super::store::Query {
+                limit: 10,
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!(stored.len(), 3);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

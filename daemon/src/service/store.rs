@@ -155,6 +155,12 @@ impl Store {
         Ok(self.conn.last_insert_rowid())
     }
 
+    /// The free-space floor, changed (tests play a disk filling and emptying).
+    #[cfg(test)]
+    pub(crate) fn set_min_free_bytes(&mut self, bytes: u64) {
+        self.cfg.min_free_bytes = bytes;
+    }
+
     /// Delete entries older than the retention; returns how many.
     pub fn prune(&mut self, now_unix_s: f64) -> Result<usize, StoreError> {
         let cutoff = now_unix_s - self.cfg.retention_days * 86_400.0;
