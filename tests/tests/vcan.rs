@@ -278,20 +278,51 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
         "vcan: the original's first frame left {:.1} ms after its clock zero",
         lead_s * 1e3
     );
+    // The original's first command after its record (the start of its
+    // next phase): the actuators' feedback from then on answers that
+    // command, which a replayed station a sample or two behind — still
+    // weighing — would take for a disobedient valve or compressor. So the
+    // feedback stops there; the sensors go on for 2 s, so that a replay
+    // that lags can still finish its weighing.
+    let is_command = |r: &protocol::candump::LogRecord| {
+        let id = r.frame.id().raw();
+        id & 0x780 == 0x200 && (id & 0x7F) < 32
+    };
+    let next_command_s = records
+        .iter()
+        .filter(|r| is_command(r) && r.timestamp.as_secs_f64() >= t0_s + finished_s - 1e-3)
+        .map(|r| r.timestamp.as_secs_f64())
+        .next()
+        .unwrap_or(f64::INFINITY);
+    let is_actuator_feedback = |r: &protocol::candump::LogRecord| {
+        matches!(
+            protocol::Message::decode(&r.frame),
+            Ok(protocol::Message::Measurement {
+                reading: protocol::Reading::ValvePosition(_)
+                    | protocol::Reading::Compressor { .. }
+                    | protocol::Reading::ControlValve { .. }
+                    | protocol::Reading::ThrottlePosition { .. },
+                ..
+            })
+        )
+    };
     let plant_only: Vec<&protocol::candump::LogRecord> = records
         .iter()
         .filter(|r| {
             let id = r.frame.id().raw();
             let node = id & 0x7F;
             let t = r.timestamp.as_secs_f64();
-            // Up to the record (the end of weighing): what follows is the
-            // original station's next phase, which a replayed station a
-            // sample behind would take for a disobedient valve.
             t >= t0_s
-                && t <= t0_s + finished_s + 0.2
-                && (id == 0 || (id & 0x780 != 0x200 && node < 32))
+                && t <= t0_s + finished_s + 2.0
+                && !(t >= next_command_s && is_actuator_feedback(r))
+                && (id == 0 || (!is_command(r) && node < 32))
         })
         .collect();
+    println!(
+        "vcan: replay log: the plant's frames to {:.2} s after the record, actuator feedback to the original's next command {:.1} ms after it",
+        2.0,
+        (next_command_s - t0_s - finished_s) * 1e3
+    );
     std::fs::write(
         dir.join("replay.log"),
         protocol::candump::format_log(plant_only.iter().copied()),
