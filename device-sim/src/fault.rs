@@ -165,18 +165,49 @@ impl FaultSpec {
 #[derive(Debug, Clone)]
 pub struct FaultInjector {
     faults: Vec<Fault>,
+    /// When each fault first made the plant differ from a sound one (its
+    /// onset at the sensors), once it has.
+    onsets: Vec<Option<Duration>>,
     rng: Rng,
 }
 
 impl FaultInjector {
     /// An injector for scheduled faults, with its own random stream.
     pub fn new(faults: Vec<Fault>, rng: Rng) -> Self {
-        FaultInjector { faults, rng }
+        let onsets = vec![None; faults.len()];
+        FaultInjector {
+            faults,
+            onsets,
+            rng,
+        }
     }
 
     /// Add a fault at run time (tests do this).
     pub fn inject(&mut self, fault: Fault) {
         self.faults.push(fault);
+        self.onsets.push(None);
+    }
+
+    /// Note, at `now`, the onset of every fault of `slot` in force that
+    /// `shows` says makes a difference now (a stuck valve only once it is
+    /// told to move, a stuck switch only once the level crosses it; most
+    /// faults at once). Slot-less bus faults count for every slot.
+    pub fn note_onsets(
+        &mut self,
+        now: Duration,
+        slot: StationSlot,
+        shows: impl Fn(FaultKind) -> bool,
+    ) {
+        for (f, onset) in self.faults.iter().zip(self.onsets.iter_mut()) {
+            if onset.is_none() && f.slot == slot && f.active(now) && shows(f.kind) {
+                *onset = Some(now);
+            }
+        }
+    }
+
+    /// The faults with their onsets so far.
+    pub fn onsets(&self) -> impl Iterator<Item = (&Fault, Option<Duration>)> + '_ {
+        self.faults.iter().zip(self.onsets.iter().copied())
     }
 
     /// The faults in force at `now` for `slot`.

@@ -375,7 +375,18 @@ impl Plant {
             rig.watchdog(t);
             let faults: Vec<FaultKind> = self.faults.active(t, rig.slot).collect();
             rig.step(line, &faults);
+            let gas = self.separated_gas_m3_s;
+            let r: &Rig = rig;
+            self.faults
+                .note_onsets(t, rig.slot, |k| r.fault_shows(k, line, gas));
         }
+    }
+
+    /// Every scheduled fault with the simulated time it first made the
+    /// plant differ from a sound one (`None`: not yet). A station's reaction
+    /// time to a fault is measured from here.
+    pub fn fault_onsets(&self) -> Vec<(Fault, Option<Duration>)> {
+        self.faults.onsets().map(|(f, o)| (*f, o)).collect()
     }
 
     fn publish(&mut self, t: Duration) {
@@ -544,6 +555,26 @@ impl Rig {
     /// Whether the command watchdog holds the actuators in their safe state.
     fn in_fail_safe(&self) -> bool {
         self.fail_safe
+    }
+
+    /// Whether fault `k` (in force) makes this rig differ from a sound one
+    /// now: a stuck valve once it is commanded the other way, a stuck level
+    /// switch once the level is on its other side, a weak compressor once it
+    /// is told to run; anything else at once.
+    fn fault_shows(&self, k: FaultKind, line_pa: f64, gas_m3_s: f64) -> bool {
+        match k {
+            FaultKind::ValveStuck { valve, open } => self
+                .valves
+                .iter()
+                .find(|v| v.component == valve)
+                .is_some_and(|v| v.open_target != open),
+            FaultKind::LevelSwitchStuck(c, wet) => {
+                (self.true_value(c, line_pa, gas_m3_s) > 0.5) != wet
+            }
+            // A weak compressor once it is told to run.
+            FaultKind::CompressorWeak(_) => self.compressor_on,
+            _ => true,
+        }
     }
 
     fn step(&mut self, line_pa: f64, faults: &[FaultKind]) {

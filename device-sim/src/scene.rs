@@ -14,8 +14,9 @@ use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The built-in scenes: (name, TOML text).
-pub const BUILTIN: [(&str, &str); 10] = [
+/// The built-in scenes: (name, TOML text). The `fault-…` scenes are the
+/// fault matrix (docs/faults.md): the `oil` scene with one fault each.
+pub const BUILTIN: &[(&str, &str)] = &[
     ("helical-mud", include_str!("../scenes/helical-mud.toml")),
     ("helical-oil", include_str!("../scenes/helical-oil.toml")),
     ("water", include_str!("../scenes/water.toml")),
@@ -38,7 +39,118 @@ pub const BUILTIN: [(&str, &str); 10] = [
         "quick-helical",
         include_str!("../scenes/quick-helical.toml"),
     ),
+    (
+        "fault-ev6-stuck-open",
+        include_str!("../scenes/fault-ev6-stuck-open.toml"),
+    ),
+    (
+        "fault-ev6-stuck-closed",
+        include_str!("../scenes/fault-ev6-stuck-closed.toml"),
+    ),
+    (
+        "fault-ev10-stuck-open",
+        include_str!("../scenes/fault-ev10-stuck-open.toml"),
+    ),
+    (
+        "fault-ev10-stuck-closed",
+        include_str!("../scenes/fault-ev10-stuck-closed.toml"),
+    ),
+    (
+        "fault-ev21-stuck-open",
+        include_str!("../scenes/fault-ev21-stuck-open.toml"),
+    ),
+    (
+        "fault-ev21-stuck-closed",
+        include_str!("../scenes/fault-ev21-stuck-closed.toml"),
+    ),
+    (
+        "fault-dv16-stuck-open",
+        include_str!("../scenes/fault-dv16-stuck-open.toml"),
+    ),
+    (
+        "fault-dv16-stuck-closed",
+        include_str!("../scenes/fault-dv16-stuck-closed.toml"),
+    ),
+    (
+        "fault-ev10-feedback-lost",
+        include_str!("../scenes/fault-ev10-feedback-lost.toml"),
+    ),
+    (
+        "fault-ls17-dead",
+        include_str!("../scenes/fault-ls17-dead.toml"),
+    ),
+    (
+        "fault-ls17-lt14-dead",
+        include_str!("../scenes/fault-ls17-lt14-dead.toml"),
+    ),
+    (
+        "fault-ls18-dead",
+        include_str!("../scenes/fault-ls18-dead.toml"),
+    ),
+    (
+        "fault-pg20-stuck-low",
+        include_str!("../scenes/fault-pg20-stuck-low.toml"),
+    ),
+    (
+        "fault-compressor-not-starting",
+        include_str!("../scenes/fault-compressor-not-starting.toml"),
+    ),
+    (
+        "fault-line-lost-mid-fill",
+        include_str!("../scenes/fault-line-lost-mid-fill.toml"),
+    ),
+    (
+        "fault-fm9-frames-stop",
+        include_str!("../scenes/fault-fm9-frames-stop.toml"),
+    ),
+    (
+        "fault-sg19-heartbeat-stops",
+        include_str!("../scenes/fault-sg19-heartbeat-stops.toml"),
+    ),
 ];
+
+/// `base = "NAME"`: the scene is the built-in scene NAME with this file's
+/// tables laid over it (tables merge key by key; any other value, arrays
+/// included, replaces). One level: a base cannot have a base.
+fn with_base(origin: &str, text: &str) -> Result<toml::Table, SceneError> {
+    let parse = |name: &str, t: &str| {
+        t.parse::<toml::Table>().map_err(|e| SceneError::Parse {
+            name: name.to_string(),
+            message: e.to_string(),
+        })
+    };
+    let mut over = parse(origin, text)?;
+    let Some(base) = over.remove("base") else {
+        return Ok(over);
+    };
+    let invalid = |message: String| SceneError::Invalid {
+        name: origin.to_string(),
+        message,
+    };
+    let name = base
+        .as_str()
+        .ok_or_else(|| invalid("base must name a built-in scene".into()))?;
+    let (_, base_text) = BUILTIN
+        .iter()
+        .find(|(n, _)| *n == name)
+        .ok_or_else(|| invalid(format!("base {name:?} is not a built-in scene")))?;
+    let mut merged = parse(name, base_text)?;
+    if merged.contains_key("base") {
+        return Err(invalid(format!("base {name:?} has a base itself")));
+    }
+    fn merge(into: &mut toml::Table, from: toml::Table) {
+        for (k, v) in from {
+            match (into.get_mut(&k), v) {
+                (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+                (_, v) => {
+                    into.insert(k, v);
+                }
+            }
+        }
+    }
+    merge(&mut merged, over);
+    Ok(merged)
+}
 
 /// Why a scene could not be loaded.
 #[derive(Debug, thiserror::Error)]
@@ -444,10 +556,14 @@ impl Scene {
 
     /// Parse and validate TOML text; `origin` names it in errors.
     pub fn from_toml(origin: &str, text: &str) -> Result<Scene, SceneError> {
-        let file: SceneFile = toml::from_str(text).map_err(|e| SceneError::Parse {
-            name: origin.to_string(),
-            message: e.to_string(),
-        })?;
+        let table = with_base(origin, text)?;
+        let file: SceneFile =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| SceneError::Parse {
+                    name: origin.to_string(),
+                    message: e.to_string(),
+                })?;
         let invalid = |message: String| SceneError::Invalid {
             name: origin.to_string(),
             message,

@@ -193,6 +193,8 @@ fn scene_errors_are_clear() {
         ("name = \"x\"\n[fluid]\nmodel = \"newtonian\"\nviscosity_pa_s = 0.01\ndensity_kg_m3 = 1000.0\nbogus = 1\n", "unknown field"),
         ("name = \"x\"\n[fluid]\nmodel = \"newtonian\"\nviscosity_pa_s = 0.01\ndensity_kg_m3 = 1000.0\n[[faults]]\nkind = \"valve_stuck\"\ncomponent = \"PG8\"\n", "not an on/off valve"),
         ("name = \"x\"\n[fluid]\nmodel = \"newtonian\"\nviscosity_pa_s = 0.01\ndensity_kg_m3 = 1000.0\n[rig]\nhigh_level_m = 0.01\n", "low_level_m < high_level_m"),
+        ("base = \"no-such\"\nname = \"x\"\n", "not a built-in scene"),
+        ("base = 3\nname = \"x\"\n", "base must name a built-in scene"),
     ];
     for (text, needle) in bad {
         let e = Scene::from_toml("t", text).unwrap_err().to_string();
@@ -203,6 +205,20 @@ fn scene_errors_are_clear() {
     for (name, _) in rheo_device_sim::scene::BUILTIN {
         Scene::load(name).unwrap_or_else(|e| panic!("{name}: {e}"));
     }
+    // A scene on a base: the base's tables with its own laid over them.
+    let s = Scene::from_toml(
+        "t",
+        "base = \"oil\"\nname = \"x\"\n[fluid]\nviscosity_pa_s = 0.05\n",
+    )
+    .unwrap();
+    let oil = Scene::load("oil").unwrap();
+    assert_eq!(s.name, "x");
+    assert_eq!(s.fluid.density_kg_m3, oil.fluid.density_kg_m3);
+    assert_ne!(
+        format!("{:?}", s.fluid.rheology),
+        format!("{:?}", oil.fluid.rheology)
+    );
+    assert_eq!(s.instruments, oil.instruments);
 }
 
 #[test]
