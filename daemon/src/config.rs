@@ -56,6 +56,10 @@ pub struct StationConfig {
     pub vent_atmospheric_pa: f64,
     /// Level transmitter 14 high-high limit (overfill).
     pub level_high_high_m: f64,
+    /// Level transmitter 14 low-low limit: a return still running below it
+    /// means level sensor 18 failed to end it (the tank would blow air into
+    /// the line). Below LS18's height.
+    pub level_low_low_m: f64,
     /// Gauge 20 limit (tank overpressure).
     pub tank_pressure_max_pa: f64,
     /// Gauge 8 limit (line overpressure into the tube).
@@ -132,6 +136,7 @@ impl Default for StationConfig {
             return_margin_pa: 50e3,
             vent_atmospheric_pa: 1e3,
             level_high_high_m: 0.14,
+            level_low_low_m: 0.015,
             tank_pressure_max_pa: 600e3,
             line_pressure_max_pa: 250e3,
             rest_timeout_s: 60.0,
@@ -206,6 +211,7 @@ impl StationConfig {
             ("gas_check_s", self.gas_check_s),
             ("rest_min_s", self.rest_min_s),
             ("level_high_high_m", self.level_high_high_m),
+            ("level_low_low_m", self.level_low_low_m),
             ("tank_pressure_max_pa", self.tank_pressure_max_pa),
             ("line_pressure_max_pa", self.line_pressure_max_pa),
             ("rest_timeout_s", self.rest_timeout_s),
@@ -230,6 +236,15 @@ impl StationConfig {
                     reason: format!("must be a positive number, got {v}"),
                 });
             }
+        }
+        if self.level_low_low_m >= self.level_high_high_m {
+            errs.push(ConfigError {
+                field: "level_low_low_m",
+                reason: format!(
+                    "must be below level_high_high_m ({} m), got {}",
+                    self.level_high_high_m, self.level_low_low_m
+                ),
+            });
         }
         let non_negative = [
             ("entrance_loss_k", self.entrance_loss_k),

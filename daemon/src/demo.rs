@@ -37,6 +37,8 @@ pub fn station_config_for(scene: &Scene, slot: u8) -> StationConfig {
         fill_finish_pa: scene.station.fill_finish_pa,
         // High-high sits between level sensor 17 and the tank top.
         level_high_high_m: r.high_level_m + 0.25 * (r.tank_height_m - r.high_level_m),
+        // Low-low halfway down to the bottom from level sensor 18.
+        level_low_low_m: 0.5 * r.low_level_m,
         ..d
     }
 }
@@ -188,6 +190,41 @@ pub enum DemoError {
     },
 }
 
+/// Simulated milliseconds from the onset at the sensors of the latest of
+/// `slot`'s scheduled faults that had shown by `trip_s` to the trip at
+/// `trip_s` (when the station sends its safe commands); `None` when no
+/// scheduled fault had shown (the station tripped on something else).
+pub fn safe_state_after_ms(
+    plant: &device_sim::Plant,
+    slot: protocol::StationSlot,
+    trip_s: f64,
+) -> Option<f64> {
+    plant
+        .fault_onsets()
+        .iter()
+        .filter(|(f, _)| f.slot == slot)
+        .filter_map(|(_, onset)| *onset)
+        .map(|o| o.as_secs_f64())
+        .filter(|&o| o <= trip_s + 1e-9)
+        .fold(None, |best: Option<f64>, o| {
+            Some(best.map_or(o, |b| b.max(o)))
+        })
+        .map(|o| ((trip_s - o) * 1e3).max(0.0))
+}
+
+/// When every scheduled fault of the scene has ended; `None` if one never
+/// does (or there are none).
+pub fn faults_clear_at(plant: &device_sim::Plant) -> Option<Duration> {
+    let onsets = plant.fault_onsets();
+    if onsets.is_empty() {
+        return None;
+    }
+    onsets
+        .iter()
+        .map(|(f, _)| f.until)
+        .try_fold(Duration::ZERO, |acc, u| u.map(|u| acc.max(u)))
+}
+
 /// Run the demo, writing JSON lines to `out`.
 pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
     let mut scene = Scene::load(&opts.scene)?;
@@ -223,6 +260,7 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
     let mut printed = 0usize;
     let mut done = 0u64;
     let mut faults = 0usize;
+    let mut restarted = false;
     while done < wanted {
         if h.now() > limit {
             return Err(DemoError::TimedOut {
@@ -261,8 +299,19 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
                 }
                 Event::Fault(f) => {
                     let mut v = serde_json::to_value(f).map_err(std::io::Error::from)?;
+                    let slot = h
+                        .stations
+                        .stations()
+                        .iter()
+                        .find(|s| s.name() == f.station)
+                        .map(|s| s.slot());
+                    let after_ms = slot.and_then(|s| safe_state_after_ms(&h.plant, s, f.at_s));
                     if let Some(o) = v.as_object_mut() {
                         o.insert("record".into(), "fault".into());
+                        o.insert("event".into(), "fault".into());
+                        let cause = o.get("interlock").cloned().unwrap_or_default();
+                        o.insert("cause".into(), cause);
+                        o.insert("safe_state_after_ms".into(), after_ms.into());
                     }
                     write_line(out, &v)?;
                     faults += 1;
@@ -288,12 +337,29 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
                 .iter()
                 .all(|s| s.phase() == PhaseName::Faulted)
         {
-            let msg = h
-                .faults()
-                .last()
-                .map(|f| f.message.clone())
-                .unwrap_or_default();
-            return Err(DemoError::Faulted(msg));
+            // A scene's faults that all end: once they have, start again as
+            // the operator would (the fault is latched until then).
+            // Once only: a station that faults again after that has a
+            // fault the scene did not schedule.
+            match faults_clear_at(&h.plant) {
+                Some(clear) if h.now() >= clear + Duration::from_secs(1) && !restarted => {
+                    tracing::info!(
+                        t_s = h.now().as_secs_f64(),
+                        "the scene's faults have cleared: operator start"
+                    );
+                    h.command(OperatorCommand::Start);
+                    restarted = true;
+                }
+                Some(_) if !restarted => {}
+                _ => {
+                    let msg = h
+                        .faults()
+                        .last()
+                        .map(|f| f.message.clone())
+                        .unwrap_or_default();
+                    return Err(DemoError::Faulted(msg));
+                }
+            }
         }
     }
     Ok(())

@@ -26,6 +26,9 @@ pub enum PhaseName {
     Vent,
     /// Helical station: sweeping control valve 8 and collecting points.
     Sweep,
+    /// Emptying a tank found full at rest (pressurise and return, nothing
+    /// measured); the cycle follows.
+    Drain,
 }
 
 /// Quality flags on a cycle record.
@@ -34,6 +37,9 @@ pub enum PhaseName {
 pub enum Flag {
     /// Fewer than two steps measured: no flow curve.
     TooFewSteps,
+    /// The steps gave no flow curve (no flow or no pressure drop through the
+    /// tube, e.g. the line lost its pressure mid-fill): no viscosity.
+    NoFlowCurve,
     /// Steps too close together to tell `n` apart; `n` and `K` are withheld.
     NUnresolved,
     /// A step never became steady and was skipped.
@@ -147,6 +153,19 @@ pub struct CycleRecord {
 pub enum Interlock {
     /// Level transmitter 14 above the high-high limit.
     OverfillLevel {
+        /// Level read.
+        level_m: f64,
+    },
+    /// Flow meter 9 counted more into the tank during the fill than the tank
+    /// holds up to its high-high level (level sensor 17 and level
+    /// transmitter 14 both missed it).
+    OverfillVolume {
+        /// Volume counted, m³.
+        volume_m3: f64,
+    },
+    /// Level transmitter 14 below its low-low limit while the return still
+    /// ran: level sensor 18 did not end it.
+    ReturnBelowLowLow {
         /// Level read.
         level_m: f64,
     },

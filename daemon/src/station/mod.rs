@@ -125,6 +125,8 @@ struct Latest {
     p5_pa: Option<f64>,
     p11_pa: Option<f64>,
     gas_m3_s: Option<f64>,
+    /// Level sensor 17's last state (wet: the tank is full to it).
+    ls17_wet: Option<bool>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -205,13 +207,21 @@ struct Weigh {
 
 #[derive(Debug, Clone)]
 enum Phase {
-    Idle { start_at: Option<Duration> },
+    Idle {
+        start_at: Option<Duration>,
+    },
     Faulted,
     Rest(Box<Rest>),
     Fill(Box<Fill>),
     Weigh(Box<Weigh>),
-    Pressurise,
-    Return,
+    /// `drain`: emptying a tank found full at rest (after an overfill or a
+    /// restart mid-cycle) without measuring; the cycle begins after.
+    Pressurise {
+        drain: bool,
+    },
+    Return {
+        drain: bool,
+    },
     Vent,
 }
 
@@ -223,12 +233,17 @@ impl Phase {
             Phase::Rest(_) => PhaseName::Rest,
             Phase::Fill(_) => PhaseName::Fill,
             Phase::Weigh(_) => PhaseName::Weigh,
-            Phase::Pressurise => PhaseName::Pressurise,
-            Phase::Return => PhaseName::Return,
+            Phase::Pressurise { drain: true } | Phase::Return { drain: true } => PhaseName::Drain,
+            Phase::Pressurise { drain: false } => PhaseName::Pressurise,
+            Phase::Return { drain: false } => PhaseName::Return,
             Phase::Vent => PhaseName::Vent,
         }
     }
 }
+
+/// How far level 14 may rise with the inlet closed before a level above
+/// high-high counts as an overfill (noise and the fill's tail are mm).
+const LEVEL_RISE_AT_REST_M: f64 = 0.010;
 
 /// One Marsh-funnel station. See the module docs for the contract.
 #[derive(Debug, Clone)]
@@ -245,6 +260,11 @@ pub struct Station {
     stop_requested: bool,
     lost_frames: u64,
     lost_at_fill_start: u64,
+    /// The lowest level 14 has read since the inlet last closed (`None`
+    /// while filling): a level above high-high is an overfill while filling,
+    /// or when it rises from here with nothing filling (EV21 or EV6 letting
+    /// mud in); a tank merely found full is drained instead.
+    still_level_m: Option<f64>,
     bus: BusLink,
     out: VecDeque<Output>,
 }
@@ -308,6 +328,7 @@ impl Station {
             stop_requested: false,
             lost_frames: 0,
             lost_at_fill_start: 0,
+            still_level_m: None,
             bus: BusLink::default(),
             out: VecDeque::new(),
             cfg,
@@ -428,8 +449,8 @@ impl Station {
                 }
             }
             Phase::Weigh(_) => t = t.min(phase_timeout(self.cfg.weigh_timeout_s)),
-            Phase::Pressurise => t = t.min(phase_timeout(self.cfg.pressurise_timeout_s)),
-            Phase::Return => t = t.min(phase_timeout(self.cfg.return_timeout_s)),
+            Phase::Pressurise { .. } => t = t.min(phase_timeout(self.cfg.pressurise_timeout_s)),
+            Phase::Return { .. } => t = t.min(phase_timeout(self.cfg.return_timeout_s)),
             Phase::Vent => t = t.min(phase_timeout(self.cfg.vent_timeout_s)),
         }
         let data = Duration::from_secs_f64(self.cfg.data_timeout_s);
@@ -529,8 +550,10 @@ impl Station {
                 }
             }
             Phase::Weigh(_) => timeout(PhaseName::Weigh, self.cfg.weigh_timeout_s),
-            Phase::Pressurise => timeout(PhaseName::Pressurise, self.cfg.pressurise_timeout_s),
-            Phase::Return => timeout(PhaseName::Return, self.cfg.return_timeout_s),
+            Phase::Pressurise { .. } => {
+                timeout(PhaseName::Pressurise, self.cfg.pressurise_timeout_s)
+            }
+            Phase::Return { .. } => timeout(PhaseName::Return, self.cfg.return_timeout_s),
             Phase::Vent => timeout(PhaseName::Vent, self.cfg.vent_timeout_s),
             _ => None,
         };
@@ -713,6 +736,23 @@ impl Station {
                     Phase::Fill(f) => {
                         let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
                         f.volume.push(t, q);
+                        // The third barrier against an overfill, independent
+                        // of LS17 and LT14: the flow meter's volume alone may
+                        // not exceed the tank up to its high-high level.
+                        let limit_m3 = self.cfg.level_high_high_m * self.cfg.tank_area_m2;
+                        let volume_m3 = f.volume.volume_m3;
+                        if volume_m3 > limit_m3 {
+                            self.trip(
+                                now,
+                                Interlock::OverfillVolume { volume_m3 },
+                                format!(
+                                    "flow meter 9 counted {:.3} L into the tank, more than its {:.3} L up to high-high",
+                                    volume_m3 * 1e3,
+                                    limit_m3 * 1e3
+                                ),
+                            );
+                            return;
+                        }
                         if !f.finishing {
                             f.flow.push(t, q);
                             if let Some(s) = &mut f.steady {
@@ -743,11 +783,12 @@ impl Station {
                 }
                 match &mut self.phase {
                     Phase::Rest(r) => r.tank_pa.push(t, pressure_pa),
-                    Phase::Pressurise => {
+                    Phase::Pressurise { drain } => {
+                        let drain = *drain;
                         // Without a line reading the return would be a guess: wait.
                         if let Some(line) = self.latest.p5_pa {
                             if pressure_pa >= line + self.cfg.return_margin_pa {
-                                self.transition(now, Phase::Return, Pattern::RETURN);
+                                self.transition(now, Phase::Return { drain }, Pattern::RETURN);
                             }
                         }
                     }
@@ -763,7 +804,29 @@ impl Station {
                 }
             }
             (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
-                if level_m > self.cfg.level_high_high_m {
+                let filling = matches!(self.phase, Phase::Fill(_));
+                self.still_level_m = if filling {
+                    None
+                } else {
+                    Some(self.still_level_m.map_or(level_m, |l| l.min(level_m)))
+                };
+                let rising = self
+                    .still_level_m
+                    .is_some_and(|l| level_m > l + LEVEL_RISE_AT_REST_M);
+                if level_m < self.cfg.level_low_low_m && matches!(self.phase, Phase::Return { .. })
+                {
+                    self.trip(
+                        now,
+                        Interlock::ReturnBelowLowLow { level_m },
+                        format!(
+                            "level 14 reads {:.1} mm in the return, low-low {:.1} mm: level sensor 18 did not end it",
+                            level_m * 1e3,
+                            self.cfg.level_low_low_m * 1e3
+                        ),
+                    );
+                    return;
+                }
+                if level_m > self.cfg.level_high_high_m && (filling || rising) {
                     self.trip(
                         now,
                         Interlock::OverfillLevel { level_m },
@@ -800,13 +863,14 @@ impl Station {
                 }
                 _ => {}
             },
-            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet: true, .. }) => {
-                if matches!(self.phase, Phase::Fill(_)) {
+            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet, .. }) => {
+                self.latest.ls17_wet = Some(wet);
+                if wet && matches!(self.phase, Phase::Fill(_)) {
                     self.end_fill(now);
                 }
             }
             (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => {
-                if matches!(self.phase, Phase::Return) {
+                if matches!(self.phase, Phase::Return { .. }) {
                     self.transition(now, Phase::Vent, Pattern::SAFE);
                 }
             }
@@ -840,6 +904,9 @@ impl Station {
     }
 
     fn enter_rest(&mut self, now: Duration) {
+        // A rest starts the watch for mud coming in afresh (after an
+        // operator start the level may have jumped while faulted).
+        self.still_level_m = None;
         let w = self.cfg.steady_window_s;
         let rest = Rest {
             mass: SteadyWindow::new(w),
@@ -868,6 +935,14 @@ impl Station {
         }
         let [m, l, z, q] =
             [&r.mass, &r.level, &r.dp_zero, &r.flow_zero].map(|w| window_stats(w, f64::MIN));
+        // A tank found full (level sensor 17 wet, or above high-high after
+        // an overfill): empty it first; a fill from there would measure
+        // nothing and could overflow.
+        if self.latest.ls17_wet == Some(true) || l.mean() > self.cfg.level_high_high_m {
+            tracing::info!(station = %self.cfg.name, level_m = l.mean(), "tank full at rest: drain first");
+            self.transition(now, Phase::Pressurise { drain: true }, Pattern::PRESSURISE);
+            return;
+        }
         let baseline = Baseline {
             mass_kg: (m.mean(), m.std_of_mean()),
             level_m: (l.mean(), l.std_of_mean()),
@@ -1000,7 +1075,7 @@ impl Station {
         let Phase::Weigh(w) = &self.phase else { return };
         let record = self.build_record(now, w);
         self.out.push_back(Output::Record(Box::new(record)));
-        self.transition(now, Phase::Pressurise, Pattern::PRESSURISE);
+        self.transition(now, Phase::Pressurise { drain: false }, Pattern::PRESSURISE);
     }
 
     fn build_record(&self, now: Duration, w: &Weigh) -> CycleRecord {
@@ -1057,6 +1132,10 @@ impl Station {
         let curve = rheology::flow_curve(&means, &setup);
         if fill.steps.len() < 2 {
             flags.push(Flag::TooFewSteps);
+        } else if curve.is_none() {
+            // Steps were measured but gave nothing (no flow or no pressure
+            // drop: the line lost its pressure mid-fill): say so.
+            flags.push(Flag::NoFlowCurve);
         }
         let mut steps = Vec::new();
         let mut reynolds_max: Option<f64> = None;
