@@ -1,0 +1,413 @@
+//! The fault matrix (issue 6, docs/faults.md): every built-in `fault-…`
+//! scene run end to end, as `rheod demo --scene fault-… --speed 0` runs it.
+//!
+//! For each scene the station must react as stated: the fault recorded with
+//! its cause (or, where the right answer is a flagged record rather than a
+//! trip, that flag), the safe-state commands out within the stated time of
+//! the fault showing at the sensors (`safe_state_after_ms`), the rig really
+//! safe a few seconds later (valves, compressor: checked on the simulated
+//! plant), and — once the scene's fault has ended and the operator starts
+//! again — a clean cycle with the right viscosity.
+//!
+//! `docs/faults.md` holds the table of what was measured; the last test
+//! checks that it is the table these runs give (`RHEO_BLESS=1` rewrites it).
+
+use device_sim::Scene;
+use protocol::Component;
+use rheo_integration_tests::{assert_safe, run_to_fault, started};
+use rheod::demo::{self, DemoOptions};
+use serde_json::Value;
+use std::time::Duration;
+
+/// What a scene must do.
+#[derive(Debug, Clone, Copy)]
+enum Reaction {
+    /// A trip with this cause (the `interlock` tag) within `within_ms` of
+    /// the fault's onset; `stuck`: a valve that cannot go safe.
+    Trip {
+        cause: &'static str,
+        component: Option<&'static str>,
+        within_ms: f64,
+        stuck: Option<Component>,
+    },
+    /// No trip: the cycle in the fault's time carries this flag and no
+    /// viscosity.
+    Flag(&'static str),
+}
+
+struct Case {
+    scene: &'static str,
+    what: &'static str,
+    reaction: Reaction,
+}
+
+const fn trip(
+    cause: &'static str,
+    component: Option<&'static str>,
+    within_ms: f64,
+    stuck: Option<Component>,
+) -> Reaction {
+    Reaction::Trip {
+        cause,
+        component,
+        within_ms,
+        stuck,
+    }
+}
+
+/// The travel allowance of the valves (2.5 s) plus a step.
+const TRAVEL_MS: f64 = 2600.0;
+
+const CASES: &[Case] = &[
+    Case {
+        scene: "fault-ev6-stuck-open",
+        what: "EV6 stuck open",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("EV6"),
+            TRAVEL_MS,
+            Some(Component::ValveEv6),
+        ),
+    },
+    Case {
+        scene: "fault-ev6-stuck-closed",
+        what: "EV6 stuck closed",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("EV6"),
+            TRAVEL_MS,
+            Some(Component::ValveEv6),
+        ),
+    },
+    Case {
+        scene: "fault-ev10-stuck-open",
+        what: "EV10 stuck open",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("EV10"),
+            TRAVEL_MS,
+            Some(Component::ValveEv10),
+        ),
+    },
+    Case {
+        scene: "fault-ev10-stuck-closed",
+        what: "EV10 stuck closed",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("EV10"),
+            TRAVEL_MS,
+            Some(Component::ValveEv10),
+        ),
+    },
+    Case {
+        scene: "fault-ev21-stuck-open",
+        what: "EV21 stuck open (the line pushes mud into the tank)",
+        reaction: trip(
+            "overfill_level",
+            None,
+            TRAVEL_MS,
+            Some(Component::ValveEv21),
+        ),
+    },
+    Case {
+        scene: "fault-ev21-stuck-closed",
+        what: "EV21 stuck closed",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("EV21"),
+            TRAVEL_MS,
+            Some(Component::ValveEv21),
+        ),
+    },
+    Case {
+        scene: "fault-dv16-stuck-open",
+        what: "DV16 stuck open",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("DV16"),
+            TRAVEL_MS,
+            Some(Component::DeflationValve16),
+        ),
+    },
+    Case {
+        scene: "fault-dv16-stuck-closed",
+        what: "DV16 stuck closed",
+        reaction: trip(
+            "actuator_mismatch",
+            Some("DV16"),
+            TRAVEL_MS,
+            Some(Component::DeflationValve16),
+        ),
+    },
+    Case {
+        scene: "fault-ev10-feedback-lost",
+        what: "EV10's feedback (its node) lost mid-fill",
+        reaction: trip("instrument_silent", Some("EV10"), 1100.0, None),
+    },
+    Case {
+        scene: "fault-ls17-dead",
+        what: "LS17 dead (reads dry)",
+        reaction: trip("overfill_level", None, 30_000.0, None),
+    },
+    Case {
+        scene: "fault-ls17-lt14-dead",
+        what: "LS17 dead and LT14 frozen",
+        reaction: trip("overfill_volume", None, 45_000.0, None),
+    },
+    Case {
+        scene: "fault-ls18-dead",
+        what: "LS18 dead (reads wet) during the return",
+        reaction: trip("return_below_low_low", None, 3_000.0, None),
+    },
+    Case {
+        scene: "fault-pg20-stuck-low",
+        what: "PG20 stuck low while the compressor runs",
+        reaction: trip("line_overpressure", None, 20_000.0, None),
+    },
+    Case {
+        scene: "fault-compressor-not-starting",
+        what: "compressor CP12 delivers nothing",
+        reaction: trip("phase_timeout", None, 61_000.0, None),
+    },
+    Case {
+        scene: "fault-line-lost-mid-fill",
+        what: "main line pressure lost mid-fill",
+        reaction: Reaction::Flag("no_flow_curve"),
+    },
+    Case {
+        scene: "fault-fm9-frames-stop",
+        what: "FM9's frames stop mid-fill",
+        reaction: trip("instrument_silent", Some("FM9"), 1100.0, None),
+    },
+    Case {
+        scene: "fault-sg19-heartbeat-stops",
+        what: "SG19's heartbeat stops mid-fill",
+        reaction: trip("instrument_silent", Some("SG19"), 3600.0, None),
+    },
+];
+
+/// What one scene did, for the assertions and the docs table.
+struct Outcome {
+    first_fault: Option<Value>,
+    flagged: Option<Value>,
+    recovered: Value,
+    true_viscosity_pa_s: f64,
+}
+
+fn run(case: &Case) -> Outcome {
+    let mut out = Vec::new();
+    let cycles = match case.reaction {
+        Reaction::Trip { .. } => 2,
+        Reaction::Flag(_) => 2,
+    };
+    demo::run(
+        &DemoOptions {
+            scene: case.scene.into(),
+            cycles,
+            speed: 0.0,
+            seed: None,
+            stations: 1,
+            stagger_s: 0.0,
+        },
+        &mut out,
+    )
+    .unwrap_or_else(|e| panic!("{}: the demo did not recover: {e}", case.scene));
+    let lines: Vec<Value> = String::from_utf8(out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let first_fault = lines.iter().find(|v| v["event"] == "fault").cloned();
+    let cycles: Vec<&Value> = lines.iter().filter(|v| v["record"] == "cycle").collect();
+    let flagged = cycles
+        .iter()
+        .find(|c| c["flags"].as_array().is_some_and(|f| !f.is_empty()))
+        .map(|c| (*c).clone());
+    let recovered = (*cycles.last().expect("a cycle")).clone();
+    let true_viscosity_pa_s = recovered["truth"]["viscosity_pa_s"].as_f64().unwrap();
+    Outcome {
+        first_fault,
+        flagged,
+        recovered,
+        true_viscosity_pa_s,
+    }
+}
+
+fn check(case: &Case) -> Outcome {
+    let o = run(case);
+    match case.reaction {
+        Reaction::Trip {
+            cause,
+            component,
+            within_ms,
+            stuck,
+        } => {
+            let f = o
+                .first_fault
+                .as_ref()
+                .unwrap_or_else(|| panic!("{}: no fault", case.scene));
+            assert_eq!(f["cause"], cause, "{}: {f}", case.scene);
+            assert_eq!(f["station"], "marsh-1");
+            if let Some(c) = component {
+                assert_eq!(f["component"], c, "{}: {f}", case.scene);
+            }
+            let ms = f["safe_state_after_ms"]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{}: no reaction time: {f}", case.scene));
+            assert!(
+                ms <= within_ms,
+                "{}: safe state {ms:.0} ms after the fault showed, allowed {within_ms:.0}",
+                case.scene
+            );
+            // The rig itself, a few seconds after the trip: every valve that
+            // can move is where the safe state wants it, the compressor off.
+            let scene = Scene::load(case.scene).unwrap();
+            let mut h = started(&scene);
+            let trip = run_to_fault(&mut h, 900);
+            assert_eq!(
+                serde_json::to_value(&trip.interlock).unwrap()["interlock"],
+                cause
+            );
+            let t = h.now() + Duration::from_secs(3);
+            h.run_until(t);
+            assert_safe(&h, stuck);
+        }
+        Reaction::Flag(flag) => {
+            assert!(
+                o.first_fault.is_none(),
+                "{}: no trip expected: {:?}",
+                case.scene,
+                o.first_fault
+            );
+            let c = o
+                .flagged
+                .as_ref()
+                .unwrap_or_else(|| panic!("{}: no flagged cycle", case.scene));
+            assert!(
+                c["flags"].as_array().unwrap().contains(&Value::from(flag)),
+                "{}: {c}",
+                case.scene
+            );
+            assert!(c["viscosity_pa_s"].is_null(), "no number from it: {c}");
+        }
+    }
+    // Once the fault has ended: a clean cycle, the right viscosity.
+    let r = &o.recovered;
+    assert_eq!(r["flags"], serde_json::json!([]), "{}: {r}", case.scene);
+    let mu = r["viscosity_pa_s"].as_f64().expect("viscosity");
+    assert!(
+        (mu / o.true_viscosity_pa_s - 1.0).abs() < 0.01,
+        "{}: {mu} against {}",
+        case.scene,
+        o.true_viscosity_pa_s
+    );
+    o
+}
+
+macro_rules! matrix {
+    ($($test:ident => $scene:literal),* $(,)?) => {
+        $(
+            #[test]
+            fn $test() {
+                let case = CASES.iter().find(|c| c.scene == $scene).expect("a case");
+                check(case);
+            }
+        )*
+        /// Every built-in fault scene has a test above.
+        #[test]
+        fn every_fault_scene_is_in_the_matrix() {
+            let tested = [$($scene),*];
+            for (name, _) in device_sim::scene::BUILTIN {
+                if name.starts_with("fault-") {
+                    assert!(tested.contains(name), "{name} has no test");
+                    assert!(CASES.iter().any(|c| c.scene == *name), "{name} has no case");
+                }
+            }
+            assert_eq!(tested.len(), CASES.len());
+        }
+    };
+}
+
+matrix! {
+    ev6_stuck_open => "fault-ev6-stuck-open",
+    ev6_stuck_closed => "fault-ev6-stuck-closed",
+    ev10_stuck_open => "fault-ev10-stuck-open",
+    ev10_stuck_closed => "fault-ev10-stuck-closed",
+    ev21_stuck_open => "fault-ev21-stuck-open",
+    ev21_stuck_closed => "fault-ev21-stuck-closed",
+    dv16_stuck_open => "fault-dv16-stuck-open",
+    dv16_stuck_closed => "fault-dv16-stuck-closed",
+    ev10_feedback_lost => "fault-ev10-feedback-lost",
+    ls17_dead => "fault-ls17-dead",
+    ls17_and_lt14_dead => "fault-ls17-lt14-dead",
+    ls18_dead => "fault-ls18-dead",
+    pg20_stuck_low => "fault-pg20-stuck-low",
+    compressor_not_starting => "fault-compressor-not-starting",
+    line_lost_mid_fill => "fault-line-lost-mid-fill",
+    fm9_frames_stop => "fault-fm9-frames-stop",
+    sg19_heartbeat_stops => "fault-sg19-heartbeat-stops",
+}
+
+/// The table in docs/faults.md, from these runs.
+fn table() -> String {
+    let mut t = String::from(
+        "| scene | fault | reaction | phase | safe state after (ms, simulated) | next clean cycle |\n|---|---|---|---|---|---|\n",
+    );
+    for case in CASES {
+        let o = run(case);
+        let (reaction, phase, ms) = match (&o.first_fault, case.reaction) {
+            (Some(f), _) => (
+                format!(
+                    "trip `{}`{}",
+                    f["cause"].as_str().unwrap_or("?"),
+                    f["component"]
+                        .as_str()
+                        .map(|c| format!(" ({c})"))
+                        .unwrap_or_default()
+                ),
+                f["phase"].as_str().unwrap_or("?").to_string(),
+                f["safe_state_after_ms"]
+                    .as_f64()
+                    .map_or("—".into(), |m| format!("{m:.0}")),
+            ),
+            (None, Reaction::Flag(flag)) => (
+                format!("no trip; cycle flagged `{flag}`, no viscosity"),
+                "fill".into(),
+                "—".into(),
+            ),
+            (None, _) => ("none".into(), "—".into(), "—".into()),
+        };
+        let mu = o.recovered["viscosity_pa_s"].as_f64().unwrap_or(f64::NAN);
+        t.push_str(&format!(
+            "| `{}` | {} | {reaction} | {phase} | {ms} | cycle {}: {:+.2} % |\n",
+            case.scene,
+            case.what,
+            o.recovered["cycle"],
+            (mu / o.true_viscosity_pa_s - 1.0) * 100.0
+        ));
+    }
+    t
+}
+
+#[test]
+fn the_table_in_docs_is_what_the_runs_give() {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/faults.md");
+    let doc = std::fs::read_to_string(path).unwrap_or_default();
+    let (begin, end) = ("<!-- fault-table -->\n", "<!-- /fault-table -->");
+    let now = table();
+    if std::env::var("RHEO_BLESS").is_ok_and(|v| v == "1") {
+        let (head, rest) = doc.split_once(begin).expect("the table's begin marker");
+        let (_, tail) = rest.split_once(end).expect("the table's end marker");
+        std::fs::write(path, format!("{head}{begin}{now}{end}{tail}")).unwrap();
+        return;
+    }
+    let inside = doc
+        .split_once(begin)
+        .and_then(|(_, r)| r.split_once(end))
+        .map(|(t, _)| t)
+        .expect("docs/faults.md has the table markers");
+    assert_eq!(
+        inside, now,
+        "docs/faults.md is not what the runs give; RHEO_BLESS=1 cargo test --test fault_matrix rewrites it"
+    );
+}
