@@ -508,8 +508,9 @@ fn interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly() {
 /// open) with device-sim still running, and start it again at once, within
 /// the nodes' 3 s command watchdog: the restarted rheod's first command to
 /// every actuator (candump's record) is its safe state, before any cycle
-/// command; the restarted run starts its first cycle from rest; and the
-/// store holds every entry the killed process reported.
+/// command; the restarted run drains the tank the killed one left full and
+/// then measures a clean cycle; and the store holds every entry the killed
+/// process reported.
 #[test]
 fn sigkill_while_pressurised_then_restart_commands_safe_first() {
     use protocol::{CanFrame, Command as Cmd, Component, Message, ValveCommand};
@@ -550,36 +551,38 @@ fn sigkill_while_pressurised_then_restart_commands_safe_first() {
     });
     assert_eq!(phase["from"], "idle", "{phase}");
     assert_eq!(phase["to"], "rest", "{phase}");
-    second.wait_for("fill after the restart", Duration::from_secs(60), |v| {
+    // The killed run left mud in the tank (level sensor 17 wet): the
+    // restarted station drains it first (pressurise, return, nothing
+    // measured), then measures a clean cycle — no operator needed.
+    let fill = second.wait_for("fill after the restart", Duration::from_secs(90), |v| {
         v["event"] == "phase" && v["to"] == "fill"
     });
+    let phases: Vec<String> = second
+        .json()
+        .into_iter()
+        .filter(|v| v["event"] == "phase")
+        .map(|v| v["to"].as_str().unwrap_or("?").to_string())
+        .collect();
+    println!(
+        "vcan: phases after the restart: {phases:?} (fill at {})",
+        fill["t_s"]
+    );
+    assert!(
+        phases
+            .iter()
+            .take_while(|p| *p != "fill")
+            .any(|p| p == "drain"),
+        "a drain before the first fill: {phases:?}"
+    );
     let outcome = second.wait_for("the first cycle's end", Duration::from_secs(90), |v| {
         v["record"] == "cycle" || v["event"] == "fault"
     });
-    println!("vcan: first outcome after the restart: {outcome}");
-    // The killed run left mud in the tank: the first cycle finds level 17
-    // wet at once and says so without numbers; its return empties the
-    // tank, and the next cycle is clean — no operator needed.
     assert_eq!(outcome["record"], "cycle", "not a fault: {outcome}");
-    let flags = outcome["flags"].as_array().cloned().unwrap_or_default();
-    if !flags.is_empty() {
-        assert!(
-            flags.contains(&Value::from("fill_ended_early")),
-            "{outcome}"
-        );
-        assert!(
-            outcome["viscosity_pa_s"].is_null(),
-            "no number from it: {outcome}"
-        );
-        let clean = second.wait_for("the next cycle", Duration::from_secs(90), |v| {
-            v["record"] == "cycle" && v["cycle"] == 2
-        });
-        assert_eq!(clean["flags"], serde_json::json!([]), "{clean}");
-        println!(
-            "vcan: the cycle after that is clean: viscosity {} Pa·s",
-            clean["viscosity_pa_s"]
-        );
-    }
+    assert_eq!(outcome["flags"], serde_json::json!([]), "{outcome}");
+    println!(
+        "vcan: first cycle after the restart and drain: viscosity {} Pa·s, flags []",
+        outcome["viscosity_pa_s"]
+    );
     assert!(second.stop("-TERM").success());
     dump.stop("-INT");
 
