@@ -169,6 +169,14 @@ pub enum Interlock {
         /// Level read.
         level_m: f64,
     },
+    /// The tank still read full at rest after a drain: level sensor 17 or
+    /// level transmitter 14 is wrong (another drain would loop).
+    FullAfterDrain {
+        /// Level read.
+        level_m: f64,
+        /// Level sensor 17 read wet.
+        ls17_wet: bool,
+    },
     /// The fill ran longer than its timeout (level sensor 17 never tripped).
     OverfillTimeout {
         /// Fill duration.

@@ -84,6 +84,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenes/fault-ls17-lt14-dead.toml"),
     ),
     (
+        "fault-ls17-stuck-wet",
+        include_str!("../scenes/fault-ls17-stuck-wet.toml"),
+    ),
+    (
         "fault-ls18-dead",
         include_str!("../scenes/fault-ls18-dead.toml"),
     ),

@@ -155,6 +155,11 @@ const CASES: &[Case] = &[
         reaction: trip("overfill_volume", None, 45_000.0, None),
     },
     Case {
+        scene: "fault-ls17-stuck-wet",
+        what: "LS17 stuck wet (the tank looks full)",
+        reaction: trip("full_after_drain", None, 30_000.0, None),
+    },
+    Case {
         scene: "fault-ls18-dead",
         what: "LS18 dead (reads wet) during the return",
         reaction: trip("return_below_low_low", None, 3_000.0, None),
@@ -340,6 +345,7 @@ matrix! {
     ev10_feedback_lost => "fault-ev10-feedback-lost",
     ls17_dead => "fault-ls17-dead",
     ls17_and_lt14_dead => "fault-ls17-lt14-dead",
+    ls17_stuck_wet => "fault-ls17-stuck-wet",
     ls18_dead => "fault-ls18-dead",
     pg20_stuck_low => "fault-pg20-stuck-low",
     compressor_not_starting => "fault-compressor-not-starting",

@@ -265,6 +265,9 @@ pub struct Station {
     /// or when it rises from here with nothing filling (EV21 or EV6 letting
     /// mud in); a tank merely found full is drained instead.
     still_level_m: Option<f64>,
+    /// The last return was a drain (no fill since): a rest that finds the
+    /// tank full again trips instead of draining for ever.
+    drained: bool,
     bus: BusLink,
     out: VecDeque<Output>,
 }
@@ -329,6 +332,7 @@ impl Station {
             lost_frames: 0,
             lost_at_fill_start: 0,
             still_level_m: None,
+            drained: false,
             bus: BusLink::default(),
             out: VecDeque::new(),
             cfg,
@@ -870,7 +874,8 @@ impl Station {
                 }
             }
             (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => {
-                if matches!(self.phase, Phase::Return { .. }) {
+                if let Phase::Return { drain } = self.phase {
+                    self.drained = drain;
                     self.transition(now, Phase::Vent, Pattern::SAFE);
                 }
             }
@@ -939,6 +944,24 @@ impl Station {
         // an overfill): empty it first; a fill from there would measure
         // nothing and could overflow.
         if self.latest.ls17_wet == Some(true) || l.mean() > self.cfg.level_high_high_m {
+            if self.drained {
+                // Drained and still full: a level instrument is lying (LS17
+                // stuck wet, LT14 stuck high). Draining again would loop.
+                let level_m = l.mean();
+                self.trip(
+                    now,
+                    Interlock::FullAfterDrain {
+                        level_m,
+                        ls17_wet: self.latest.ls17_wet == Some(true),
+                    },
+                    format!(
+                        "tank still full after a drain: level 14 reads {:.1} mm, level sensor 17 {}",
+                        level_m * 1e3,
+                        if self.latest.ls17_wet == Some(true) { "wet" } else { "dry" }
+                    ),
+                );
+                return;
+            }
             tracing::info!(station = %self.cfg.name, level_m = l.mean(), "tank full at rest: drain first");
             self.transition(now, Phase::Pressurise { drain: true }, Pattern::PRESSURISE);
             return;
@@ -949,6 +972,7 @@ impl Station {
             dp_zero_pa: (z.mean(), z.std_of_mean()),
             flow_zero_m3_s: (q.mean(), q.std_of_mean()),
         };
+        self.drained = false;
         self.cycle += 1;
         self.lost_at_fill_start = self.lost_frames;
         let w = self.cfg.steady_window_s;
