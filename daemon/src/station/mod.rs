@@ -22,12 +22,19 @@
 //! Weigh (strain gauge 19 settles) → Pressurise (16 closed, 13 open, 12 on,
 //! until gauge 20 exceeds gauge 5 by the margin) → Return (21 open until level
 //! sensor 18 goes dry) → Vent (16 open until gauge 20 reads atmospheric) → Rest.
-//! The record of a cycle is emitted at the end of Weigh.
+//! The record of a cycle is emitted at the end of Weigh. A rest that finds
+//! the tank full (level sensor 17 wet, or level 14 above high-high with
+//! nothing coming in: after an overfill trip or a restart mid-cycle) drains
+//! it first — Drain: pressurise and return as above, nothing measured — and
+//! trips if the tank still reads full after that.
 //!
 //! # Interlocks
 //!
-//! In every phase: overfill (level 14 above high-high, or the fill timing out),
-//! tank overpressure (gauge 20), line overpressure (gauge 8), an actuator not
+//! In every phase: overfill (level 14 above high-high while filling or
+//! rising with the inlet closed, flow meter 9 counting more than the tank
+//! holds to high-high, or the fill timing out), a return below level 14's
+//! low-low (level sensor 18 failed to end it), tank overpressure (gauge 20),
+//! line overpressure (gauge 8), an actuator not
 //! reporting its commanded state within its travel allowance, a required
 //! instrument silent (data or heartbeat), a required instrument reporting a
 //! sensor fault, and a phase exceeding its timeout. Each sends the safe state
