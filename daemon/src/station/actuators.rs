@@ -124,8 +124,18 @@ struct Actuator {
     want: bool,
     since: Duration,
     report: Option<Report>,
+    /// When the reports began to disagree with the command (`None` while
+    /// they agree).
+    disagrees_since: Option<Duration>,
     alarmed: bool,
 }
+
+/// How long a report must have disagreed with the command, once the travel
+/// allowance is over, before it trips: one report period or two. A single
+/// disagreeing report (a glitch, or a recording's feedback a sample ahead of
+/// a replayed station) does not; a valve that moves on its own trips within
+/// this of moving.
+pub const MISMATCH_DEBOUNCE: Duration = Duration::from_millis(300);
 
 /// A mismatch that has outlasted the travel allowance.
 #[derive(Debug, Clone, PartialEq)]
@@ -168,6 +178,7 @@ impl Actuators {
                     want: Pattern::SAFE.get(component),
                     since: now,
                     report: None,
+                    disagrees_since: Some(now),
                     alarmed: false,
                 })
                 .collect(),
@@ -219,6 +230,11 @@ impl Actuators {
                 a.want = want;
                 a.since = now;
                 a.alarmed = false;
+                if !a.report.is_some_and(|r| r.matches(want)) {
+                    a.disagrees_since.get_or_insert(now);
+                } else {
+                    a.disagrees_since = None;
+                }
                 out.push(self.command(&self.items[i]));
             }
         }
@@ -247,21 +263,32 @@ impl Actuators {
         out.extend(self.setpoints());
     }
 
-    /// A report arrived from an actuator.
-    pub fn handle_report(&mut self, component: Component, report: Report) {
+    /// A report arrived from an actuator at `now`.
+    pub fn handle_report(&mut self, now: Duration, component: Component, report: Report) {
         if let Some(a) = self.items.iter_mut().find(|a| a.component == component) {
             a.report = Some(report);
             if report.matches(a.want) {
                 a.alarmed = false;
+                a.disagrees_since = None;
+            } else {
+                a.disagrees_since.get_or_insert(now);
             }
         }
+    }
+
+    /// When `a`'s disagreement becomes a mismatch: the travel allowance over
+    /// and the disagreement [`MISMATCH_DEBOUNCE`] old.
+    fn due(&self, a: &Actuator) -> Option<Duration> {
+        a.disagrees_since
+            .map(|d| (a.since + self.allowance).max(d + MISMATCH_DEBOUNCE))
     }
 
     /// Mismatches due at `now` (each reported once until the command changes).
     pub fn check(&mut self, now: Duration) -> Vec<Mismatch> {
         let mut found = Vec::new();
-        for a in &mut self.items {
-            if a.alarmed || now < a.since + self.allowance {
+        let due: Vec<Option<Duration>> = self.items.iter().map(|a| self.due(a)).collect();
+        for (a, due) in self.items.iter_mut().zip(due) {
+            if a.alarmed || due.is_none_or(|d| now < d) {
                 continue;
             }
             let ok = a.report.is_some_and(|r| r.matches(a.want));
@@ -301,7 +328,7 @@ impl Actuators {
         self.items
             .iter()
             .filter(|a| !a.alarmed && !a.report.is_some_and(|r| r.matches(a.want)))
-            .map(|a| a.since + self.allowance)
+            .filter_map(|a| self.due(a))
             .fold(self.next_refresh, Duration::min)
     }
 
@@ -317,5 +344,84 @@ impl Actuators {
         self.items
             .iter()
             .all(|a| a.report.is_some_and(|r| r.matches(a.want)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(v: u64) -> Duration {
+        Duration::from_millis(v)
+    }
+
+    fn closed() -> Report {
+        Report::Valve(ValvePosition::Closed)
+    }
+
+    fn moving() -> Report {
+        Report::Valve(ValvePosition::Moving)
+    }
+
+    /// Safe state commanded at 0, every actuator reporting it.
+    fn settled_at_zero() -> Actuators {
+        let mut a = Actuators::new(
+            StationSlot::new(0).unwrap(),
+            Duration::ZERO,
+            ms(2500),
+            ms(10_000),
+            0.0,
+        );
+        a.apply(Duration::ZERO, Pattern::SAFE, &mut Vec::new());
+        for c in SWITCHED {
+            let r = match c {
+                Component::Compressor12 => Report::Compressor {
+                    running: false,
+                    fault: false,
+                },
+                Component::DeflationValve16 => Report::Valve(ValvePosition::Open),
+                _ => closed(),
+            };
+            a.handle_report(ms(100), c, r);
+        }
+        assert!(a.settled());
+        // The next command refresh far off (at 10.1 s).
+        a.refresh_due(ms(100), &mut Vec::new());
+        a
+    }
+
+    #[test]
+    fn one_disagreeing_report_does_not_trip_a_lasting_one_does() {
+        let mut a = settled_at_zero();
+        // Long after the allowance: EV6 reports moving once, then closed.
+        a.handle_report(ms(5000), Component::ValveEv6, moving());
+        assert!(a.check(ms(5100)).is_empty());
+        a.handle_report(ms(5200), Component::ValveEv6, closed());
+        assert!(a.check(ms(5400)).is_empty(), "a glitch is not a mismatch");
+        // EV6 moves on its own and stays moving: a mismatch 300 ms later.
+        a.handle_report(ms(6000), Component::ValveEv6, moving());
+        assert_eq!(a.deadline(), ms(6000) + MISMATCH_DEBOUNCE);
+        assert!(a.check(ms(6299)).is_empty());
+        let m = a.check(ms(6300));
+        assert_eq!(m.len(), 1);
+        assert_eq!(m[0].component, Component::ValveEv6);
+        assert!(a.check(ms(7000)).is_empty(), "reported once");
+    }
+
+    #[test]
+    fn a_valve_stuck_since_its_command_trips_at_the_allowance() {
+        let mut a = settled_at_zero();
+        let mut out = Vec::new();
+        a.apply(ms(1000), Pattern::FILL, &mut out);
+        assert!(!out.is_empty());
+        // EV6 never leaves closed: disagreeing since the command.
+        a.handle_report(ms(1100), Component::ValveEv6, closed());
+        assert_eq!(a.deadline(), ms(3500));
+        assert!(a.check(ms(3499)).is_empty());
+        let m = a.check(ms(3500));
+        assert!(
+            m.iter().any(|m| m.component == Component::ValveEv6),
+            "{m:?}"
+        );
     }
 }

@@ -676,12 +676,12 @@ impl Station {
                 | Component::ValveEv21,
                 Reading::ValvePosition(p),
             ) => {
-                self.actuators.handle_report(c, Report::Valve(p));
+                self.actuators.handle_report(now, c, Report::Valve(p));
                 self.check_actuators(now);
             }
             (Component::Compressor12, Reading::Compressor { running, fault }) => {
                 self.actuators
-                    .handle_report(c, Report::Compressor { running, fault });
+                    .handle_report(now, c, Report::Compressor { running, fault });
             }
             (Component::Gauge5, Reading::Pressure { pressure_pa, .. }) => {
                 self.latest.p5_pa = Some(pressure_pa)
