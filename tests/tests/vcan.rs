@@ -334,36 +334,56 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
 
 fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value, lead_s: f64) {
     let config = write_config(dir, "rheod-marsh.toml", true, ifname);
-    let mut daemon = Proc::spawn(
-        "rheod --replay",
-        Command::new(bin("rheod"))
-            .args([
-                "run",
-                "--replay",
-                "--replay-lead",
-                &format!("{lead_s:.6}"),
-                "--config",
-            ])
-            .arg(&config),
-    );
-    daemon.wait_for(
-        "waiting for the first frame",
-        Duration::from_secs(60),
-        |v| v["event"] == "waiting",
-    );
-    let mut player = Proc::spawn(
-        "canplayer",
-        Command::new("canplayer")
-            .arg("-I")
-            .arg(dir.join("replay.log")),
-    );
-    let replayed = daemon.wait_for(
-        "a cycle from the replay",
-        Duration::from_secs(240),
-        is_record("cycle"),
-    );
-    daemon.stop("-TERM");
-    player.stop("-TERM");
+    // The recording's actuator feedback answers the original station's
+    // commands. A replayed station that lags it at a phase change (seen under
+    // the VM's emulated CPU: EV10 still "moving" 300 ms into the replay's
+    // longer rest) trips on it, which says nothing about the measurement.
+    // Such an attempt ends at its first fault; three attempts are allowed and
+    // each is reported. A replay that never measures still fails.
+    const ATTEMPTS: usize = 3;
+    let mut replayed = None;
+    for attempt in 1..=ATTEMPTS {
+        let mut daemon = Proc::spawn(
+            "rheod --replay",
+            Command::new(bin("rheod"))
+                .args([
+                    "run",
+                    "--replay",
+                    "--replay-lead",
+                    &format!("{lead_s:.6}"),
+                    "--config",
+                ])
+                .arg(&config),
+        );
+        daemon.wait_for(
+            "waiting for the first frame",
+            Duration::from_secs(60),
+            |v| v["event"] == "waiting",
+        );
+        let mut player = Proc::spawn(
+            "canplayer",
+            Command::new("canplayer")
+                .arg("-I")
+                .arg(dir.join("replay.log")),
+        );
+        let outcome = daemon.wait_for(
+            "a cycle (or a fault) from the replay",
+            Duration::from_secs(240),
+            |v| v["record"] == "cycle" || v["event"] == "fault",
+        );
+        daemon.stop("-TERM");
+        player.stop("-TERM");
+        if outcome["record"] == "cycle" {
+            println!("vcan: canplayer replay: measured on attempt {attempt} of {ATTEMPTS}");
+            replayed = Some(outcome);
+            break;
+        }
+        println!(
+            "vcan: canplayer replay: attempt {attempt} of {ATTEMPTS} tripped on the recording's timing: {}",
+            outcome["message"]
+        );
+    }
+    let replayed = replayed.unwrap_or_else(|| panic!("no replay of {ATTEMPTS} measured"));
     std::fs::write(dir.join("replay.record.json"), replayed.to_string()).unwrap();
     println!("vcan: canplayer replay record: {replayed}");
     let field = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
