@@ -17,7 +17,8 @@ usage:
       device-sim on vcan0. --replay starts the stations' clock at the first frame on the
       bus, for a recording replayed with canplayer (cut at the original run's first frame);
       --replay-lead is how long after the original's clock zero (its ready line's
-      epoch_unix_s) that first frame was recorded.
+      epoch_unix_s) that first frame was recorded. A replay's records go to stdout only
+      (not into the store, HTTP or WITS0).
   rheod check-config [FILE]
       Check a config (default /etc/rheod/rheod.toml): every problem with its key path.
   rheod demo --http ADDR [--data-dir DIR] [--config FILE] [--scene NAME] [--helical-scene NAME]
@@ -202,21 +203,39 @@ fn run(args: &[String]) -> Result<(), String> {
                 let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
                     .map_err(|e| e.to_string())?;
                 tracing::info!(interface = %cfg.interface, "on the bus");
-                let summary = rheod::service::run_service(
-                    &cfg,
-                    set,
-                    bus,
-                    RunOptions {
-                        start: cfg.start,
-                        clock_from_first_frame: replay,
-                        first_frame_lead: std::time::Duration::from_secs_f64(lead_s),
-                    },
-                    transport::shutdown_signal(),
-                    std::io::stdout(),
-                    |_| {},
-                )
-                .await
-                .map_err(|e| e.to_string())?;
+                let opts = RunOptions {
+                    start: cfg.start,
+                    clock_from_first_frame: replay,
+                    first_frame_lead: std::time::Duration::from_secs_f64(lead_s),
+                };
+                let summary = if replay {
+                    // A replay is an analysis of a recording, not the rig:
+                    // its records go to stdout only, never into the rig's
+                    // store or its HTTP and WITS0 outputs (and no commit
+                    // holds up the replayed frames).
+                    let stdout = std::io::stdout();
+                    rheod::run::run_stations(
+                        set,
+                        bus,
+                        opts,
+                        None,
+                        transport::shutdown_signal(),
+                        &mut rheod::run::JsonLines::new(stdout.lock()),
+                    )
+                    .await
+                    .map_err(|e| e.to_string())?
+                } else {
+                    rheod::service::run_service(
+                        &cfg,
+                        set,
+                        bus,
+                        opts,
+                        transport::shutdown_signal(),
+                        std::io::stdout(),
+                        |_| {},
+                    )
+                    .await?
+                };
                 eprintln!(
                     "rheod: stopped in the safe state; {} records, {} faults; bus {:?}",
                     summary.records, summary.faults, summary.bus
