@@ -73,15 +73,17 @@ pub fn parse_line(text: &str) -> Result<LogRecord, ParseErrorKind> {
 fn parse_timestamp(ts: &str) -> Option<Duration> {
     let inner = ts.strip_prefix('(')?.strip_suffix(')')?;
     let (secs, frac) = inner.split_once('.')?;
-    if secs.is_empty() || frac.is_empty() || frac.len() > 9 {
+    // Microseconds at most, as candump writes them: more digits would be
+    // dropped when the log is written again (found by the fuzzer).
+    if secs.is_empty() || frac.is_empty() || frac.len() > 6 {
         return None;
     }
     if !secs.bytes().all(|b| b.is_ascii_digit()) || !frac.bytes().all(|b| b.is_ascii_digit()) {
         return None;
     }
     let secs: u64 = secs.parse().ok()?;
-    let nanos: u32 = format!("{frac:0<9}").parse().ok()?;
-    Some(Duration::new(secs, nanos))
+    let micros: u32 = format!("{frac:0<6}").parse().ok()?;
+    Some(Duration::new(secs, micros * 1000))
 }
 
 /// Parse `ID#DATA` (the third field of a log line, also `cansend` syntax).
@@ -181,6 +183,18 @@ mod tests {
         let r = parse_line("(1.5) can1 7FF#R").unwrap();
         assert!(r.frame.is_remote());
         assert_eq!(format_line(&r), "(1.500000) can1 7FF#R");
+    }
+
+    #[test]
+    fn a_timestamp_finer_than_microseconds_is_refused() {
+        // Found by the `candump_log` fuzz target: a seventh digit was read,
+        // then lost when the log was written again.
+        assert!(matches!(
+            parse_line("(1765497697.6800004) vcan0 184#20"),
+            Err(ParseErrorKind::Timestamp(_))
+        ));
+        let r = parse_line("(1.68) vcan0 184#20").unwrap();
+        assert_eq!(parse_line(&format_line(&r)).unwrap(), r);
     }
 
     #[test]

@@ -65,10 +65,13 @@ pub fn check(text: &str) -> Result<RunConfig, Vec<Problem>> {
             let key = e
                 .span()
                 .map_or_else(|| "file".to_string(), |s| key_path_at(text, s.start));
-            return Err(vec![Problem {
-                key,
-                reason: e.message().to_string(),
-            }]);
+            // The parser gives some errors (a control character in a
+            // comment, found by the fuzzer) no message: say what it is.
+            let reason = match e.message().trim() {
+                "" => "not valid TOML here (a control character or a stray byte?)".to_string(),
+                m => m.to_string(),
+            };
+            return Err(vec![Problem { key, reason }]);
         }
     };
     let mut out = Vec::new();
@@ -219,6 +222,15 @@ mod tests {
                 .any(|e| e.reason.contains("already used by marsh[0]")),
             "{errs:?}"
         );
+    }
+
+    #[test]
+    fn a_nul_in_a_comment_is_a_problem_with_a_reason() {
+        // Found by the `config` fuzz target: the parser's message was empty.
+        let errs = check("interface = \"vcan0\"\n# a\0comment\n").unwrap_err();
+        assert_eq!(errs.len(), 1, "{errs:?}");
+        assert_eq!(errs[0].key, "line 2", "{errs:?}");
+        assert!(!errs[0].reason.is_empty(), "{errs:?}");
     }
 
     #[test]

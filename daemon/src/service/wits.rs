@@ -52,6 +52,11 @@ pub fn is_known(code: &str) -> bool {
     ITEMS.iter().any(|(c, _)| *c == code)
 }
 
+/// The longest item line a block holds, CR LF not counted: a 4-digit code
+/// and a value of at most 7 integer digits, a sign and 2 decimals. Receivers
+/// read fixed-size fields; a value that does not fit is not sent.
+pub const MAX_LINE: usize = 4 + 1 + 7 + 3;
+
 /// The value of `code` from `r` in `units`, if the record has it.
 pub fn value(r: &MudReport, code: &str, units: Units) -> Option<f64> {
     let density = match units {
@@ -77,7 +82,9 @@ pub fn value(r: &MudReport, code: &str, units: Units) -> Option<f64> {
         "2055" => theta(5),
         _ => None,
     }
-    .filter(|v| v.is_finite())
+    // A value the fixed fields cannot hold (found by the fuzzer: a stored
+    // n of 5.7 gave a 21-digit θ600) is not sent.
+    .filter(|v| v.is_finite() && v.abs() < 1e7)
 }
 
 /// One WITS0 block with the `items` that `r` has; `None` if it has none.
@@ -166,5 +173,23 @@ mod tests {
             "{b}"
         );
         assert_eq!(block(&MudReport::default(), &items, Units::Oilfield), None);
+    }
+
+    #[test]
+    fn a_value_too_big_for_the_field_is_not_sent() {
+        // Found by the `wits_block` fuzz target: a stored n of 5.7 gave a
+        // θ600 of 2·10²⁰ and a 24-character line.
+        let r = MudReport::from_stored(
+            "interval",
+            &serde_json::json!({"consistency_m_pa_sn": 0.3, "flow_behaviour_n": 5.7}),
+            None,
+        )
+        .unwrap();
+        let b = block(&r, &default_items(), Units::Oilfield).unwrap();
+        assert!(!b.contains("2055"), "{b}");
+        for line in b.split_terminator("\r\n") {
+            assert!(line.len() <= MAX_LINE, "{line}");
+        }
+        assert!(b.contains("2050"), "the small readings still go: {b}");
     }
 }
