@@ -549,3 +549,110 @@ fn the_status_page_renders_in_headless_chromium() {
         shot.display()
     );
 }
+
+/// Open an `/events` stream and read its status line; the socket stays open.
+fn open_stream(addr: SocketAddr) -> (u16, TcpStream) {
+    let mut s = TcpStream::connect(addr).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    s.write_all(format!("GET /events HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes())
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(s.try_clone().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let code = line
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (code, s)
+}
+
+#[test]
+fn requests_are_bounded_in_size_rate_and_number() {
+    let d = demo("bounds");
+    let addr = d.addr;
+
+    // Size: a long request target, a body nobody asked for.
+    let long = format!("/status?x={}", "a".repeat(3000));
+    assert_eq!(get(addr, &long).code, 414);
+    assert_eq!(get(addr, "/status").code, 200);
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    s.write_all(
+        format!(
+            "POST /stations/marsh-1/abort HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\
+             Authorization: Bearer {TOKEN}\r\nContent-Length: 100000\r\n\r\n{}",
+            "x".repeat(2000)
+        )
+        .as_bytes(),
+    )
+    .unwrap();
+    let mut said = String::new();
+    let _ = s.read_to_string(&mut said);
+    assert!(said.starts_with("HTTP/1.1 413"), "{said}");
+    let st = get(addr, "/status").json();
+    assert_ne!(
+        station(&st, "marsh-1")["phase"],
+        "idle",
+        "the oversized abort was not applied"
+    );
+
+    // Number: /events streams beyond the bound are refused, and a closed
+    // one frees its place.
+    let mut open: Vec<TcpStream> = (0..16)
+        .map(|i| {
+            let (code, s) = open_stream(addr);
+            assert_eq!(code, 200, "stream {i}");
+            s
+        })
+        .collect();
+    assert_eq!(open_stream(addr).0, 503, "a 17th stream");
+    drop(open.pop());
+    let t0 = Instant::now();
+    loop {
+        let (code, s) = open_stream(addr);
+        if code == 200 {
+            open.push(s);
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the place is not freed"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    drop(open);
+
+    // Rate: guessing at the token is throttled, and so is a flood of control.
+    let codes: Vec<u16> = (0..30)
+        .map(|_| {
+            request(
+                addr,
+                "POST",
+                "/stations/marsh-1/abort",
+                &[("Authorization", "Bearer guess-guess-guess-guess")],
+            )
+            .code
+        })
+        .collect();
+    let refused = codes.iter().filter(|c| **c == 429).count();
+    assert!(codes.iter().all(|c| *c == 401 || *c == 429), "{codes:?}");
+    assert!(refused >= 15, "{refused} of 30 throttled: {codes:?}");
+    std::thread::sleep(Duration::from_millis(1500));
+    let bearer = format!("Bearer {TOKEN}");
+    let r = request(
+        addr,
+        "POST",
+        "/stations/nope/start",
+        &[("Authorization", bearer.as_str())],
+    );
+    assert_eq!(
+        r.code, 404,
+        "after a pause the right token is heard: {}",
+        r.body
+    );
+    report(&format!(
+        "http bounds: 414 at 3000 B, 413 at 100000 B, 17th stream 503, {refused}/30 guesses throttled (429)"
+    ));
+}

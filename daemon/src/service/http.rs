@@ -15,6 +15,15 @@
 //!
 //! Readers only: the loop owns the store's writer and the status; this module
 //! reads [`Shared`] and opens its own read-only SQLite connection.
+//!
+//! Bounds ([`Limits`], issue 6): a request line of at most
+//! [`MAX_URI_BYTES`], a body of at most [`MAX_BODY_BYTES`] (no endpoint
+//! reads one), at most [`MAX_IN_FLIGHT`] requests being answered and
+//! [`MAX_EVENT_STREAMS`] `/events` streams open at once (503 beyond), and
+//! control requests — right token or wrong — drawn from a bucket of
+//! [`CONTROL_BURST`] refilled at [`CONTROL_PER_S`] per second (429 beyond),
+//! which also bounds guessing at the token. Headers are bounded by hyper
+//! (at most 100, in a 400 KiB buffer).
 
 use super::sink::{unix_now_s, Shared, Status};
 use super::store::{self, Entry, Query};
@@ -41,6 +50,70 @@ pub const LIVENESS_S: f64 = 10.0;
 /// Most measurements one request returns.
 pub const MAX_LIMIT: usize = 10_000;
 
+/// Longest request target (path and query) answered; 414 beyond.
+pub const MAX_URI_BYTES: usize = 2048;
+/// Largest request body accepted; 413 beyond. No endpoint reads a body.
+pub const MAX_BODY_BYTES: u64 = 1024;
+/// Requests answered at once; 503 beyond (the HTTP thread never queues
+/// without bound).
+pub const MAX_IN_FLIGHT: usize = 64;
+/// `/events` streams open at once; 503 beyond.
+pub const MAX_EVENT_STREAMS: usize = 16;
+/// Control requests allowed in a burst.
+pub const CONTROL_BURST: f64 = 10.0;
+/// Control requests allowed per second, sustained.
+pub const CONTROL_PER_S: f64 = 2.0;
+
+/// The counters behind the bounds above; one per server.
+#[derive(Debug)]
+pub struct Limits {
+    in_flight: std::sync::atomic::AtomicUsize,
+    event_streams: Arc<std::sync::atomic::AtomicUsize>,
+    /// Tokens left and when they were counted.
+    control: std::sync::Mutex<(f64, std::time::Instant)>,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            in_flight: Default::default(),
+            event_streams: Default::default(),
+            control: std::sync::Mutex::new((CONTROL_BURST, std::time::Instant::now())),
+        }
+    }
+}
+
+impl Limits {
+    /// Take one control token; `false` when the bucket is empty.
+    fn take_control(&self) -> bool {
+        // A poisoned lock only means another request panicked mid-update of
+        // two numbers; the numbers are still usable.
+        let mut g = self
+            .control
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let now = std::time::Instant::now();
+        let (left, at) = *g;
+        let left = (left + now.duration_since(at).as_secs_f64() * CONTROL_PER_S).min(CONTROL_BURST);
+        if left >= 1.0 {
+            *g = (left - 1.0, now);
+            true
+        } else {
+            *g = (left, now);
+            false
+        }
+    }
+}
+
+/// Decrements a counter when dropped.
+struct Held(Arc<std::sync::atomic::AtomicUsize>);
+
+impl Drop for Held {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
 /// What the handlers share.
 #[derive(Debug, Clone)]
 pub struct AppState {
@@ -50,6 +123,49 @@ pub struct AppState {
     pub token: Option<Arc<str>>,
     /// Commands to the loop.
     pub control: tokio::sync::mpsc::Sender<Control>,
+    /// The request bounds' counters.
+    pub limits: Arc<Limits>,
+}
+
+fn busy(code: StatusCode, msg: &str) -> Response {
+    let mut r = error(code, msg);
+    r.headers_mut()
+        .insert(header::RETRY_AFTER, header::HeaderValue::from_static("1"));
+    r
+}
+
+/// The bounds every request passes before its handler.
+async fn guard(
+    State(s): State<AppState>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let uri_len = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
+    if uri_len > MAX_URI_BYTES {
+        return error(
+            StatusCode::URI_TOO_LONG,
+            format!("request target of {uri_len} bytes; at most {MAX_URI_BYTES}"),
+        );
+    }
+    let length = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    let chunked = req.headers().contains_key(header::TRANSFER_ENCODING);
+    if chunked || length.is_some_and(|n| n > MAX_BODY_BYTES) {
+        return error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("request bodies are at most {MAX_BODY_BYTES} bytes, with a Content-Length"),
+        );
+    }
+    if s.limits.in_flight.fetch_add(1, Ordering::SeqCst) >= MAX_IN_FLIGHT {
+        s.limits.in_flight.fetch_sub(1, Ordering::SeqCst);
+        return busy(StatusCode::SERVICE_UNAVAILABLE, "too many requests at once");
+    }
+    let r = next.run(req).await;
+    s.limits.in_flight.fetch_sub(1, Ordering::SeqCst);
+    r
 }
 
 /// The router.
@@ -64,6 +180,7 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/stations/{name}/{action}", post(control))
+        .layer(axum::middleware::from_fn_with_state(state.clone(), guard))
         .with_state(state)
 }
 
@@ -389,8 +506,18 @@ fn csv_response(entries: &[Entry]) -> Response {
 }
 
 async fn events(State(s): State<AppState>) -> Response {
+    let streams = s.limits.event_streams.clone();
+    if streams.fetch_add(1, Ordering::SeqCst) >= MAX_EVENT_STREAMS {
+        streams.fetch_sub(1, Ordering::SeqCst);
+        return busy(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too many /events streams open",
+        );
+    }
+    // Held by the stream: the count drops when the client goes.
+    let held = Held(streams);
     let rx = s.shared.events.subscribe();
-    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
+    let stream = futures_util::stream::unfold((rx, held), |(mut rx, held)| async move {
         loop {
             match rx.recv().await {
                 Ok(e) => {
@@ -398,7 +525,7 @@ async fn events(State(s): State<AppState>) -> Response {
                         .id(e.id.to_string())
                         .event(e.kind.clone())
                         .data(e.body.clone());
-                    return Some((Ok::<_, Infallible>(ev), rx));
+                    return Some((Ok::<_, Infallible>(ev), (rx, held)));
                 }
                 // A slow reader misses some; the store has them all.
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
@@ -742,6 +869,12 @@ async fn control(
     headers: HeaderMap,
     Path((name, action)): Path<(String, String)>,
 ) -> Response {
+    if !s.limits.take_control() {
+        return busy(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too many control requests; wait a second",
+        );
+    }
     let Some(token) = &s.token else {
         return error(
             StatusCode::UNAUTHORIZED,

@@ -159,6 +159,7 @@ pub async fn run_service<T: Transport, W: Write>(
             shared: shared.clone(),
             token: token.map(Into::into),
             control: control_tx,
+            limits: Default::default(),
         };
         let bound = http::spawn(addr, state).map_err(|e| format!("http.bind {addr}: {e}"))?;
         tracing::info!(%bound, "HTTP listening");
