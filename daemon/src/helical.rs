@@ -266,6 +266,8 @@ pub struct HelicalStation {
     next_refresh: Duration,
     raised: Vec<String>,
     lost_frames: u64,
+    /// Measurements dropped as duplicates or overtaken (not news).
+    repeated_frames: u64,
     bus: BusLink,
     out: VecDeque<Output>,
 }
@@ -295,6 +297,7 @@ impl HelicalStation {
             next_refresh: now,
             raised: Vec::new(),
             lost_frames: 0,
+            repeated_frames: 0,
             bus: BusLink::default(),
             out: VecDeque::new(),
             cfg,
@@ -571,7 +574,18 @@ impl HelicalStation {
                 }
             }
             Message::Measurement { seq, reading, .. } => {
-                self.lost_frames += self.watches[i].data(now, seq);
+                match self.watches[i].data(now, seq) {
+                    crate::station::Arrival::Fresh { lost } => self.lost_frames += lost,
+                    crate::station::Arrival::Late => {
+                        self.lost_frames = self.lost_frames.saturating_sub(1);
+                        self.repeated_frames += 1;
+                        return;
+                    }
+                    crate::station::Arrival::Repeat => {
+                        self.repeated_frames += 1;
+                        return;
+                    }
+                }
                 self.handle_reading(now, node.component, reading);
             }
             _ => {}
@@ -759,7 +773,7 @@ impl HelicalStation {
         if s.unsteady_steps > 0 {
             flags.push("step_not_steady".into());
         }
-        let lost = self.lost_frames - s.lost_at_start;
+        let lost = self.lost_frames.saturating_sub(s.lost_at_start);
         if lost > 0 {
             flags.push("frames_lost".into());
         }

@@ -58,7 +58,7 @@ pub(crate) use bus::BusLink;
 use protocol::{CanFrame, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
 use std::collections::VecDeque;
 use std::time::Duration;
-pub(crate) use watch::Watch;
+pub(crate) use watch::{Arrival, Watch};
 
 /// Operator commands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -266,6 +266,8 @@ pub struct Station {
     raised: Vec<String>,
     stop_requested: bool,
     lost_frames: u64,
+    /// Measurements dropped as duplicates or overtaken (not news).
+    repeated_frames: u64,
     lost_at_fill_start: u64,
     /// The lowest level 14 has read since the inlet last closed (`None`
     /// while filling): a level above high-high is an overfill while filling,
@@ -337,6 +339,7 @@ impl Station {
             raised: Vec::new(),
             stop_requested: false,
             lost_frames: 0,
+            repeated_frames: 0,
             lost_at_fill_start: 0,
             still_level_m: None,
             drained: false,
@@ -425,6 +428,12 @@ impl Station {
     /// Frames detected lost from sequence gaps since start.
     pub fn lost_frames(&self) -> u64 {
         self.lost_frames
+    }
+
+    /// Measurements dropped since start as duplicates or as older than one
+    /// already used (frames out of order).
+    pub fn repeated_frames(&self) -> u64 {
+        self.repeated_frames
     }
 
     /// Next output, if any.
@@ -630,7 +639,18 @@ impl Station {
             }
             Message::Measurement { seq, reading, .. } => {
                 if let Some(i) = idx {
-                    self.lost_frames += self.watches[i].data(now, seq);
+                    match self.watches[i].data(now, seq) {
+                        watch::Arrival::Fresh { lost } => self.lost_frames += lost,
+                        watch::Arrival::Late => {
+                            self.lost_frames = self.lost_frames.saturating_sub(1);
+                            self.repeated_frames += 1;
+                            return;
+                        }
+                        watch::Arrival::Repeat => {
+                            self.repeated_frames += 1;
+                            return;
+                        }
+                    }
                 }
                 self.handle_reading(now, node.component, reading, idx.is_some());
             }
@@ -1208,7 +1228,7 @@ impl Station {
                 flags.push(Flag::NotPowerLaw);
             }
         }
-        let lost = self.lost_frames - self.lost_at_fill_start;
+        let lost = self.lost_frames.saturating_sub(self.lost_at_fill_start);
         if lost > 0 {
             flags.push(Flag::FramesLost);
         }

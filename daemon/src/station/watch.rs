@@ -6,12 +6,36 @@ use crate::record::Interlock;
 use protocol::Component;
 use std::time::Duration;
 
+/// Counters not newer than the last one, in a row, taken as a restarted
+/// node's counter.
+pub(crate) const RESYNC_AFTER: u8 = 4;
+
+/// What a measurement is to its watch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Arrival {
+    /// Newer than the last: use it; `lost` frames were missed between.
+    Fresh {
+        /// Counter values skipped.
+        lost: u64,
+    },
+    /// Counted lost when a newer one came, and here now: no longer lost,
+    /// but older than a reading already used, so dropped.
+    Late,
+    /// A duplicate, or too old to tell: drop it.
+    Repeat,
+}
+
 /// One instrument's liveness.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Watch {
     last_data: Duration,
     last_heartbeat: Duration,
     last_seq: Option<u8>,
+    /// Which of the 64 counters up to `last_seq` have arrived (bit `i`:
+    /// `last_seq − i`), as an anti-replay window does it.
+    seen: u64,
+    /// Measurements in a row that were repeats.
+    behind: u8,
     data_alarmed: bool,
     heartbeat_alarmed: bool,
 }
@@ -23,6 +47,8 @@ impl Watch {
             last_data: now,
             last_heartbeat: now,
             last_seq: None,
+            seen: 0,
+            behind: 0,
             data_alarmed: false,
             heartbeat_alarmed: false,
         }
@@ -34,20 +60,44 @@ impl Watch {
         self.heartbeat_alarmed = false;
     }
 
-    /// A measurement arrived; returns the frames lost since the previous one
-    /// (a repeated counter, gap 255, counts as none).
-    pub(crate) fn data(&mut self, now: Duration, seq: u8) -> u64 {
+    /// A measurement with counter `seq` arrived at `now`: is it news?
+    ///
+    /// The counter is read as a serial number (8 bits): up to 127 ahead of
+    /// the last one is newer, and the gap is counted as lost. Behind it, a
+    /// window of the last 64 counters tells a late frame (one counted lost,
+    /// overtaken by a newer one: no longer lost, but too old to use) from a
+    /// duplicate. [`RESYNC_AFTER`] repeats in a row mean the node restarted
+    /// its counter, and the next is taken as news.
+    pub(crate) fn data(&mut self, now: Duration, seq: u8) -> Arrival {
+        let lost = match self.last_seq {
+            None => 0,
+            Some(p) => match seq.wrapping_sub(p) {
+                ahead @ 1..=127 => {
+                    self.seen = self.seen.checked_shl(u32::from(ahead)).unwrap_or(0);
+                    u64::from(ahead - 1)
+                }
+                _ => {
+                    let back = p.wrapping_sub(seq);
+                    let bit = 1u64.checked_shl(u32::from(back)).unwrap_or(0);
+                    if bit != 0 && self.seen & bit == 0 {
+                        self.seen |= bit;
+                        return Arrival::Late;
+                    }
+                    if self.behind + 1 < RESYNC_AFTER {
+                        self.behind += 1;
+                        return Arrival::Repeat;
+                    }
+                    self.seen = 0;
+                    0
+                }
+            },
+        };
+        self.seen |= 1;
+        self.behind = 0;
         self.last_data = now;
         self.data_alarmed = false;
-        let lost = match self.last_seq {
-            Some(p) => match seq.wrapping_sub(p).wrapping_sub(1) {
-                255 => 0,
-                gap => u64::from(gap),
-            },
-            None => 0,
-        };
         self.last_seq = Some(seq);
-        lost
+        Arrival::Fresh { lost }
     }
 
     /// The next time this watch can raise an alarm.
@@ -95,5 +145,58 @@ impl Watch {
             ));
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(n: u64) -> Duration {
+        Duration::from_millis(n)
+    }
+
+    #[test]
+    fn duplicates_and_overtaken_frames_are_not_news() {
+        let mut w = Watch::new(ms(0));
+        assert_eq!(w.data(ms(100), 10), Arrival::Fresh { lost: 0 });
+        assert_eq!(w.data(ms(200), 10), Arrival::Repeat, "a duplicate");
+        assert_eq!(w.data(ms(300), 12), Arrival::Fresh { lost: 1 });
+        assert_eq!(w.data(ms(310), 11), Arrival::Late, "overtaken");
+        assert_eq!(w.data(ms(320), 11), Arrival::Repeat, "and again");
+        assert_eq!(w.data(ms(400), 13), Arrival::Fresh { lost: 0 });
+        // Across the wrap.
+        let mut w = Watch::new(ms(0));
+        w.data(ms(0), 254);
+        assert_eq!(w.data(ms(1), 1), Arrival::Fresh { lost: 2 });
+        assert_eq!(w.data(ms(2), 255), Arrival::Late);
+        assert_eq!(w.data(ms(3), 254), Arrival::Repeat);
+    }
+
+    #[test]
+    fn a_restarted_counter_is_taken_after_a_few() {
+        let mut w = Watch::new(ms(0));
+        // Counters up to 50, then the node restarts at 0: 0 is 50 behind.
+        for seq in 0..=50 {
+            w.data(ms(0), seq);
+        }
+        for (i, seq) in (0..RESYNC_AFTER - 1).enumerate() {
+            assert_eq!(w.data(ms(i as u64 + 1), seq), Arrival::Repeat);
+        }
+        assert_eq!(
+            w.data(ms(10), RESYNC_AFTER - 1),
+            Arrival::Fresh { lost: 0 },
+            "the node restarted"
+        );
+        assert_eq!(w.data(ms(11), RESYNC_AFTER), Arrival::Fresh { lost: 0 });
+    }
+
+    #[test]
+    fn a_repeat_does_not_count_as_hearing_the_node() {
+        let mut w = Watch::new(ms(0));
+        w.data(ms(0), 5);
+        w.data(ms(900), 5);
+        let alarms = w.silences(Component::FlowMeter9, ms(1000), ms(1000), ms(60_000));
+        assert_eq!(alarms.len(), 1, "silent since 0 ms: {alarms:?}");
     }
 }
