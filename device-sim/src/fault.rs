@@ -66,6 +66,19 @@ pub enum FaultKind {
     FrameLoss(f64),
     /// `frame_corruption`: one bit of each frame's data flips with `probability`.
     FrameCorruption(f64),
+    /// `frame_duplicate`: each frame the plant sends goes twice with `probability`.
+    FrameDuplicate(f64),
+    /// `frame_reorder`: each frame the plant sends is held back with
+    /// `probability` and goes out 160 ms late, behind newer ones of its
+    /// own node.
+    FrameReorder(f64),
+    /// `bus_chatter`: other nodes' traffic at `value` frames/s (extended ids,
+    /// and standard ids of station slots nobody configured), as a shared
+    /// rig bus carries it. Never decoded by a station.
+    BusChatter(f64),
+    /// `garbage_burst`: `value` frames/s that do not decode (unknown ids in
+    /// the stations' range, wrong lengths, remote frames).
+    GarbageBurst(f64),
 }
 
 /// A scheduled fault.
@@ -107,6 +120,14 @@ impl FaultSpec {
                 .filter(|v| v.is_finite())
                 .ok_or(format!("fault {} needs a finite value", self.kind))
         };
+        let rate = || {
+            self.value
+                .filter(|v| v.is_finite() && (0.0..=20_000.0).contains(v))
+                .ok_or(format!(
+                    "fault {} needs a value in 0..=20000 frames/s",
+                    self.kind
+                ))
+        };
         let probability = || {
             self.probability
                 .filter(|p| (0.0..=1.0).contains(p))
@@ -141,6 +162,10 @@ impl FaultSpec {
             "vent_blocked" => FaultKind::VentBlocked,
             "frame_loss" => FaultKind::FrameLoss(probability()?),
             "frame_corruption" => FaultKind::FrameCorruption(probability()?),
+            "frame_duplicate" => FaultKind::FrameDuplicate(probability()?),
+            "frame_reorder" => FaultKind::FrameReorder(probability()?),
+            "bus_chatter" => FaultKind::BusChatter(rate()?),
+            "garbage_burst" => FaultKind::GarbageBurst(rate()?),
             other => return Err(format!("unknown fault kind {other:?}")),
         };
         let slot =
@@ -224,6 +249,38 @@ impl FaultInjector {
             .filter(|f| f.active(now))
             .filter_map(|f| pick(f.kind))
             .fold(0.0, f64::max)
+    }
+
+    /// Whether a frame the plant sends goes twice now.
+    pub fn duplicate_frame(&mut self, now: Duration) -> bool {
+        let p = self.bus_probability(now, |k| match k {
+            FaultKind::FrameDuplicate(p) => Some(p),
+            _ => None,
+        });
+        p > 0.0 && self.rng.uniform() < p
+    }
+
+    /// Whether a frame the plant sends is held back now.
+    pub fn hold_frame(&mut self, now: Duration) -> bool {
+        let p = self.bus_probability(now, |k| match k {
+            FaultKind::FrameReorder(p) => Some(p),
+            _ => None,
+        });
+        p > 0.0 && self.rng.uniform() < p
+    }
+
+    /// Frames/s of foreign traffic (`garbage: false`) or of undecodable
+    /// frames (`garbage: true`) in force now.
+    pub fn chatter_rate(&self, now: Duration, garbage: bool) -> f64 {
+        self.faults
+            .iter()
+            .filter(|f| f.active(now))
+            .filter_map(|f| match f.kind {
+                FaultKind::BusChatter(r) if !garbage => Some(r),
+                FaultKind::GarbageBurst(r) if garbage => Some(r),
+                _ => None,
+            })
+            .sum()
     }
 
     /// Whether a frame on the bus is lost now.

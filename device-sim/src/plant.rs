@@ -23,14 +23,17 @@ use crate::rng::Rng;
 use crate::scene::{GasCarryOver, InstrumentParams, LineSpec, RigSpec, Scene};
 use protocol::signal::{self, Layout};
 use protocol::{
-    CanFrame, Command, Component, ComponentKind, Message, NmtCommand, NmtState, Node, Reading,
-    StationSlot, ValveCommand, ValvePosition,
+    CanFrame, CanId, Command, Component, ComponentKind, Message, NmtCommand, NmtState, Node,
+    Reading, StationSlot, ValveCommand, ValvePosition,
 };
 use std::collections::VecDeque;
 use std::time::Duration;
 
 /// Physics step.
 pub const STEP: Duration = Duration::from_millis(20);
+/// How long `frame_reorder` holds a frame back: longer than the 100 ms
+/// publish period, so the node's next frame overtakes it.
+const REORDER_HOLD: Duration = Duration::from_millis(160);
 const STEP_S: f64 = 0.02;
 
 /// What a test or the demo may look at: the rig's true state.
@@ -118,6 +121,14 @@ pub struct Plant {
     rigs: Vec<Rig>,
     faults: FaultInjector,
     outbox: VecDeque<CanFrame>,
+    /// Frames held back by `frame_reorder`, with when they go out.
+    held: Vec<(Duration, CanFrame)>,
+    /// Foreign and garbage traffic: its own random stream, so a scene's
+    /// noise is the same with or without it; and the fractional frame owed.
+    chatter_rng: Rng,
+    chatter_owed: [f64; 2],
+    /// Slots no station uses (their ids are foreign traffic).
+    foreign_slots: Vec<StationSlot>,
 }
 
 const VALVE_ORDER: [Component; 5] = Component::VALVES;
@@ -221,6 +232,15 @@ impl Plant {
             rigs,
             faults,
             outbox: VecDeque::new(),
+            held: Vec::new(),
+            // Not forked from the master stream: the scene's noise must not
+            // depend on whether chatter is scheduled.
+            chatter_rng: Rng::new(scene.seed ^ 0xC4A7_7E12_0000_0001),
+            chatter_owed: [0.0; 2],
+            foreign_slots: (0..4)
+                .filter_map(StationSlot::new)
+                .filter(|s| !slots.contains(s))
+                .collect(),
         }
     }
 
@@ -456,11 +476,25 @@ impl Plant {
                 }
             }
         }
-        // Bus faults act on what the plant sends.
-        let mut kept = VecDeque::with_capacity(self.outbox.len());
+        self.chatter(t);
+        // Bus faults act on what the plant sends. Frames held back whose
+        // time has come go out after this step's own.
+        let (late, still): (Vec<_>, Vec<_>) = std::mem::take(&mut self.held)
+            .into_iter()
+            .partition(|(at, _)| *at <= t);
+        self.held = still;
+        let late: Vec<CanFrame> = late.into_iter().map(|(_, f)| f).collect();
+        let mut kept = VecDeque::with_capacity(self.outbox.len() + late.len());
         while let Some(mut frame) = self.outbox.pop_front() {
             if self.faults.lose_frame(t) {
                 continue;
+            }
+            if self.faults.hold_frame(t) {
+                self.held.push((t + REORDER_HOLD, frame));
+                continue;
+            }
+            if self.faults.duplicate_frame(t) {
+                kept.push_back(frame);
             }
             if let Some(bit) = self.faults.corrupt_bit(t, frame.len()) {
                 let mut data = frame.data().to_vec();
@@ -471,7 +505,74 @@ impl Plant {
             }
             kept.push_back(frame);
         }
+        kept.extend(late);
         self.outbox = kept;
+    }
+
+    /// The step's share of `bus_chatter` and `garbage_burst` traffic, mixed
+    /// in among the plant's own frames at random places.
+    fn chatter(&mut self, t: Duration) {
+        for (i, garbage) in [false, true].into_iter().enumerate() {
+            let owed = self.chatter_owed[i] + self.faults.chatter_rate(t, garbage) * STEP_S;
+            let n = owed.floor();
+            self.chatter_owed[i] = owed - n;
+            for _ in 0..n as usize {
+                let frame = if garbage {
+                    self.garbage_frame()
+                } else {
+                    self.foreign_frame()
+                };
+                let at = (self.chatter_rng.next_u64() % (self.outbox.len() as u64 + 1)) as usize;
+                self.outbox.insert(at, frame);
+            }
+        }
+    }
+
+    fn random_data(&mut self, len: usize) -> [u8; 8] {
+        let mut data = self.chatter_rng.next_u64().to_le_bytes();
+        data[len.min(8)..].fill(0);
+        data
+    }
+
+    /// Another node's frame: an extended id (half of them, or all when every
+    /// slot has a station), else a PDO of a node in an unused slot.
+    fn foreign_frame(&mut self) -> CanFrame {
+        let r = self.chatter_rng.next_u64();
+        let data = self.random_data(8);
+        let id = match self.foreign_slots.len() {
+            n if n > 0 && r & 1 == 0 => {
+                let slot = self.foreign_slots[(r >> 1) as usize % n];
+                let node = u16::from(slot.get()) * 32 + ((r >> 8) % 32) as u16;
+                CanId::Standard(0x180 + node)
+            }
+            _ => CanId::Extended(((r >> 1) & 0x1FFF_FFFF) as u32),
+        };
+        // Eight bytes and an id in range: `new` cannot fail here.
+        CanFrame::new(id, &data).unwrap_or_else(|_| unreachable!("8 bytes, valid id"))
+    }
+
+    /// A frame no station can decode: an unknown id in the stations' range,
+    /// a known id with the wrong length, or a remote frame.
+    fn garbage_frame(&mut self) -> CanFrame {
+        for _ in 0..16 {
+            let r = self.chatter_rng.next_u64();
+            let id = CanId::Standard((r & 0x7FF) as u16);
+            let len = ((r >> 11) % 9) as usize;
+            let frame = if (r >> 15).is_multiple_of(8) {
+                CanFrame::remote(id, len as u8)
+            } else {
+                let data = self.random_data(len);
+                CanFrame::new(id, &data[..len])
+            };
+            if let Ok(f) = frame {
+                if Message::try_from(&f).is_err() {
+                    return f;
+                }
+            }
+        }
+        // Sixteen decodable draws in a row: send a remote frame of the NMT
+        // id, which no station takes.
+        CanFrame::remote(CanId::Standard(0), 0).unwrap_or_else(|_| unreachable!("valid id"))
     }
 }
 

@@ -111,6 +111,22 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "fault-sg19-heartbeat-stops",
         include_str!("../scenes/fault-sg19-heartbeat-stops.toml"),
     ),
+    (
+        "fault-frames-duplicated",
+        include_str!("../scenes/fault-frames-duplicated.toml"),
+    ),
+    (
+        "fault-frames-reordered",
+        include_str!("../scenes/fault-frames-reordered.toml"),
+    ),
+    (
+        "fault-garbage-burst",
+        include_str!("../scenes/fault-garbage-burst.toml"),
+    ),
+    (
+        "load-saturated-bus",
+        include_str!("../scenes/load-saturated-bus.toml"),
+    ),
 ];
 
 /// `base = "NAME"`: the scene is the built-in scene NAME with this file's

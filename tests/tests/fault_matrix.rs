@@ -33,6 +33,11 @@ enum Reaction {
     /// No trip: the cycle in the fault's time carries this flag and no
     /// viscosity.
     Flag(&'static str),
+    /// Nothing to react to: no trip, every cycle's viscosity as without the
+    /// fault (bus faults the station must see through), and at most
+    /// `max_lost` frames per cycle counted lost (a frame still held back
+    /// when the record is made is lost to it), with no other flag.
+    Tolerated { max_lost: u64 },
 }
 
 struct Case {
@@ -189,6 +194,21 @@ const CASES: &[Case] = &[
         what: "SG19's heartbeat stops mid-fill",
         reaction: trip("instrument_silent", Some("SG19"), 3600.0, None),
     },
+    Case {
+        scene: "fault-frames-duplicated",
+        what: "30 % of frames arrive twice",
+        reaction: Reaction::Tolerated { max_lost: 0 },
+    },
+    Case {
+        scene: "fault-frames-reordered",
+        what: "10 % of frames overtaken by newer ones",
+        reaction: Reaction::Tolerated { max_lost: 3 },
+    },
+    Case {
+        scene: "fault-garbage-burst",
+        what: "60 s of 4000 undecodable frames/s",
+        reaction: Reaction::Tolerated { max_lost: 0 },
+    },
 ];
 
 /// What one scene did, for the assertions and the docs table.
@@ -196,6 +216,7 @@ struct Outcome {
     first_fault: Option<Value>,
     flagged: Option<Value>,
     recovered: Value,
+    cycles: Vec<Value>,
     true_viscosity_pa_s: f64,
 }
 
@@ -203,7 +224,7 @@ fn run(case: &Case) -> Outcome {
     let mut out = Vec::new();
     let cycles = match case.reaction {
         Reaction::Trip { .. } => 2,
-        Reaction::Flag(_) => 2,
+        Reaction::Flag(_) | Reaction::Tolerated { .. } => 2,
     };
     demo::run(
         &DemoOptions {
@@ -234,6 +255,7 @@ fn run(case: &Case) -> Outcome {
         first_fault,
         flagged,
         recovered,
+        cycles: cycles.into_iter().cloned().collect(),
         true_viscosity_pa_s,
     }
 }
@@ -295,10 +317,41 @@ fn check(case: &Case) -> Outcome {
             );
             assert!(c["viscosity_pa_s"].is_null(), "no number from it: {c}");
         }
+        Reaction::Tolerated { max_lost } => {
+            assert!(
+                o.first_fault.is_none(),
+                "{}: no trip expected: {:?}",
+                case.scene,
+                o.first_fault
+            );
+            for c in &o.cycles {
+                // A repeated or overtaken frame is not a gap in its node's
+                // counter; only a frame still on its way can count.
+                let lost = c["lost_frames"].as_u64().expect("lost_frames");
+                assert!(lost <= max_lost, "{}: {lost} lost: {c}", case.scene);
+                let allowed: &[&str] = if lost > 0 { &["frames_lost"] } else { &[] };
+                assert_eq!(
+                    c["flags"],
+                    serde_json::json!(allowed),
+                    "{}: {c}",
+                    case.scene
+                );
+                let mu = c["viscosity_pa_s"].as_f64().expect("viscosity");
+                assert!(
+                    (mu / o.true_viscosity_pa_s - 1.0).abs() < 0.01,
+                    "{} cycle {}: {mu} against {}",
+                    case.scene,
+                    c["cycle"],
+                    o.true_viscosity_pa_s
+                );
+            }
+        }
     }
     // Once the fault has ended: a clean cycle, the right viscosity.
     let r = &o.recovered;
-    assert_eq!(r["flags"], serde_json::json!([]), "{}: {r}", case.scene);
+    if !matches!(case.reaction, Reaction::Tolerated { .. }) {
+        assert_eq!(r["flags"], serde_json::json!([]), "{}: {r}", case.scene);
+    }
     let mu = r["viscosity_pa_s"].as_f64().expect("viscosity");
     assert!(
         (mu / o.true_viscosity_pa_s - 1.0).abs() < 0.01,
@@ -352,6 +405,9 @@ matrix! {
     line_lost_mid_fill => "fault-line-lost-mid-fill",
     fm9_frames_stop => "fault-fm9-frames-stop",
     sg19_heartbeat_stops => "fault-sg19-heartbeat-stops",
+    frames_duplicated => "fault-frames-duplicated",
+    frames_reordered => "fault-frames-reordered",
+    garbage_burst => "fault-garbage-burst",
 }
 
 /// The table in docs/faults.md, from these runs.
@@ -379,6 +435,11 @@ fn table() -> String {
             (None, Reaction::Flag(flag)) => (
                 format!("no trip; cycle flagged `{flag}`, no viscosity"),
                 "fill".into(),
+                "—".into(),
+            ),
+            (None, Reaction::Tolerated { max_lost }) => (
+                format!("none needed; every cycle right (≤ {max_lost} frames lost)"),
+                "all".into(),
                 "—".into(),
             ),
             (None, _) => ("none".into(), "—".into(), "—".into()),
