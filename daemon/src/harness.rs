@@ -170,6 +170,14 @@ impl Harness {
         }
         self.stations.handle_timeout(t);
         self.pump();
+        // A core's contract: after handle_timeout(t) its next deadline is
+        // later than t. One left behind makes a real loop spin on it.
+        if let Some(d) = self.stations.poll_timeout() {
+            assert!(
+                d > t,
+                "a station left a deadline ({d:?}) at or before the time it was handled ({t:?})"
+            );
+        }
     }
 
     /// Run until simulated time `until`.
@@ -198,6 +206,14 @@ impl Harness {
             }
         }
         false
+    }
+
+    /// Take everything reported so far, and forget the frames sent: a long
+    /// run that drains its events holds no history (the load test measures
+    /// the memory of the stations and the plant alone this way).
+    pub fn drain_events(&mut self) -> Vec<Event> {
+        self.sent = Vec::new();
+        std::mem::take(&mut self.events)
     }
 
     /// Everything reported so far.

@@ -263,6 +263,8 @@ pub struct HelicalStation {
     opening_cmd_since: Duration,
     opening_reported_pct: Option<f64>,
     valve_alarmed: bool,
+    /// The check at the end of the travel allowance has run.
+    valve_deadline_spent: bool,
     next_refresh: Duration,
     raised: Vec<String>,
     lost_frames: u64,
@@ -294,6 +296,7 @@ impl HelicalStation {
             opening_cmd_since: now,
             opening_reported_pct: None,
             valve_alarmed: false,
+            valve_deadline_spent: false,
             next_refresh: now,
             raised: Vec::new(),
             lost_frames: 0,
@@ -342,6 +345,7 @@ impl HelicalStation {
         }
         self.opening_cmd_since = now;
         self.valve_alarmed = false;
+        self.valve_deadline_spent = false;
         self.start_nodes(now);
         if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
             self.raised.clear();
@@ -388,6 +392,7 @@ impl HelicalStation {
             self.opening_cmd_pct = pct;
             self.opening_cmd_since = now;
             self.valve_alarmed = false;
+            self.valve_deadline_spent = false;
             let m = self.valve_command();
             self.send(vec![m]);
         }
@@ -414,7 +419,7 @@ impl HelicalStation {
                 t = t.min(d);
             }
         }
-        if !self.valve_alarmed {
+        if !self.valve_alarmed && !self.valve_deadline_spent {
             t = t.min(
                 self.opening_cmd_since + Duration::from_secs_f64(self.cfg.valve_travel_allowance_s),
             );
@@ -535,8 +540,11 @@ impl HelicalStation {
         let ok = self
             .opening_reported_pct
             .is_some_and(|r| (r - self.opening_cmd_pct).abs() <= 2.0);
+        // The allowance's deadline is spent, passed or not: a passed check
+        // must not leave it behind (the loop ran it 130,000 times a second
+        // until the next command). Later reports are checked as they come.
+        self.valve_deadline_spent = true;
         if !ok {
-            self.valve_alarmed = true;
             let reported = self
                 .opening_reported_pct
                 .map_or("nothing".to_string(), |r| format!("{r:.1} %"));
