@@ -270,6 +270,8 @@ pub trait Sink {
     /// How long the station-core call took that produced the measurement
     /// reported next (its computations). Default: ignored.
     fn computed(&mut self, _took: Duration) {}
+    /// A station timer ran `late` after its deadline. Default: ignored.
+    fn timer_ran(&mut self, _late: Duration) {}
     /// Shutdown began: the stations go to their safe state next.
     fn stopping(&mut self) {}
 }
@@ -560,6 +562,9 @@ pub async fn run_stations<T: Transport>(
             _ = ticker.tick() => sink.tick(&set, clock.now(), bus.stats())?,
             () = sleep_until(deadline) => {
                 let c0 = std::time::Instant::now();
+                if let Some(d) = deadline {
+                    sink.timer_ran(tokio::time::Instant::now().saturating_duration_since(d));
+                }
                 set.handle_timeout(clock.now());
                 took = c0.elapsed();
             }
@@ -689,5 +694,31 @@ mod tests {
         assert_eq!(cfg.interface, "vcan0");
         assert_eq!(cfg.marsh.len(), 1);
         assert_eq!(cfg.helical.len(), 1);
+    }
+
+    #[test]
+    fn a_stepped_wall_clock_moves_no_station_time() {
+        // The fault matrix's "clock jumps": frames' kernel timestamps are
+        // wall-clock times, and NTP or an operator can step the wall clock.
+        use std::time::SystemTime;
+        let mut clock = StationClock::new(None, Duration::ZERO);
+        std::thread::sleep(Duration::from_millis(20));
+        let wall = SystemTime::now();
+        let t0 = clock.frame_time(Some(wall));
+        assert!(t0 >= Duration::from_millis(20) && t0 < Duration::from_millis(500));
+        // An hour ahead, then an hour behind: timed by the monotonic clock.
+        let ahead = clock.frame_time(Some(wall + Duration::from_secs(3600)));
+        assert!(ahead < t0 + MAX_TIMESTAMP_SKEW, "{ahead:?} after {t0:?}");
+        let behind = clock.frame_time(Some(wall - Duration::from_secs(3600)));
+        assert!(
+            behind >= ahead,
+            "never backwards: {behind:?} after {ahead:?}"
+        );
+        assert!(behind < t0 + MAX_TIMESTAMP_SKEW);
+        // A frame a little older than the last one is clamped, not reversed.
+        let late = clock.frame_time(Some(wall - Duration::from_millis(100)));
+        assert!(late >= behind);
+        // Timers do not see the wall clock at all.
+        assert!(clock.now() >= late && clock.now() < Duration::from_secs(1));
     }
 }

@@ -647,6 +647,33 @@ pub fn metrics_text(st: &Status, ready: bool, now: f64) -> String {
     }
     family(
         &mut o,
+        "rheod_timer_lateness_seconds",
+        "histogram",
+        "How late the loop ran the stations' timers after their deadlines.",
+    );
+    let l = &st.timer_lateness;
+    let mut cumulative = 0;
+    for (b, n) in super::sink::LATENESS_BUCKETS_S.iter().zip(l.buckets) {
+        cumulative += n;
+        let _ = writeln!(
+            o,
+            "rheod_timer_lateness_seconds_bucket{{le=\"{b}\"}} {cumulative}"
+        );
+    }
+    let _ = writeln!(
+        o,
+        "rheod_timer_lateness_seconds_bucket{{le=\"+Inf\"}} {}\nrheod_timer_lateness_seconds_sum {}\nrheod_timer_lateness_seconds_count {}",
+        l.count, l.sum_s, l.count
+    );
+    family(
+        &mut o,
+        "rheod_timer_lateness_max_seconds",
+        "gauge",
+        "The latest any station timer ran since start.",
+    );
+    let _ = writeln!(o, "rheod_timer_lateness_max_seconds {}", l.max_s);
+    family(
+        &mut o,
         "rheod_compute_seconds",
         "summary",
         "Time of the station-core call that produced each measurement (fit included).",

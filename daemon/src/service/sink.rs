@@ -108,6 +108,39 @@ pub struct Status {
     pub store_fault: Option<String>,
     /// WITS0 blocks queued for the port, and dropped for a full queue.
     pub wits_blocks: (u64, u64),
+    /// How late the loop ran the stations' timers (as of the last tick).
+    pub timer_lateness: Lateness,
+}
+
+/// Upper bounds (seconds) of the timer-lateness histogram's buckets.
+pub const LATENESS_BUCKETS_S: [f64; 8] = [0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1];
+
+/// A histogram of how late the loop ran the stations' timers: the time from
+/// a deadline to the core being called for it. This is the station's timing
+/// as the rig sees it; HTTP load must not move it.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Lateness {
+    /// Counts at or below each of [`LATENESS_BUCKETS_S`] (not cumulative).
+    pub buckets: [u64; 8],
+    /// Sum, seconds; count; the largest, seconds.
+    pub sum_s: f64,
+    /// Timers run.
+    pub count: u64,
+    /// The latest any timer ran, seconds.
+    pub max_s: f64,
+}
+
+impl Lateness {
+    /// Count one timer run `late`.
+    pub fn add(&mut self, late: Duration) {
+        let s = late.as_secs_f64();
+        if let Some(i) = LATENESS_BUCKETS_S.iter().position(|b| s <= *b) {
+            self.buckets[i] += 1;
+        }
+        self.sum_s += s;
+        self.count += 1;
+        self.max_s = self.max_s.max(s);
+    }
 }
 
 /// State shared between the loop (writer) and the HTTP thread (readers).
@@ -154,6 +187,7 @@ pub struct ServiceSink<W: Write> {
     pending: VecDeque<Pending>,
     last_prune_unix_s: f64,
     last_compute: Option<Duration>,
+    lateness: Lateness,
 }
 
 fn reading_value(r: &Reading) -> (f64, &'static str, bool) {
@@ -241,6 +275,7 @@ impl<W: Write> ServiceSink<W> {
                 store_dropped: 0,
                 store_fault: None,
                 wits_blocks: (0, 0),
+                timer_lateness: Lateness::default(),
             }),
             events: tokio::sync::broadcast::channel(256).0,
             ready: AtomicBool::new(false),
@@ -259,6 +294,7 @@ impl<W: Write> ServiceSink<W> {
             pending: VecDeque::new(),
             last_prune_unix_s: 0.0,
             last_compute: None,
+            lateness: Lateness::default(),
         };
         (sink, shared)
     }
@@ -546,6 +582,10 @@ impl<W: Write> Sink for ServiceSink<W> {
         self.last_compute = Some(took);
     }
 
+    fn timer_ran(&mut self, late: Duration) {
+        self.lateness.add(late);
+    }
+
     fn stopping(&mut self) {
         self.notifier.stopping();
     }
@@ -563,6 +603,7 @@ impl<W: Write> Sink for ServiceSink<W> {
         {
             let mut st = self.shared.status();
             st.bus = bus;
+            st.timer_lateness = self.lateness;
             for (s, core) in st.stations.iter_mut().zip(set.stations()) {
                 let phase = serde_json::to_value(core.phase()).unwrap_or_default();
                 if s.phase != phase {
