@@ -25,7 +25,12 @@ fn hour(scene: &str, stations: u8) -> (Duration, usize, u64) {
 
 fn main() {
     println!("simulated hour of rig time (harness: core + plant + in-process bus)");
-    for (scene, n) in [("oil", 1u8), ("mud-power-law", 1), ("mud-power-law", 4)] {
+    for (scene, n) in [
+        ("oil", 1u8),
+        ("load-saturated-bus", 1),
+        ("mud-power-law", 1),
+        ("mud-power-law", 4),
+    ] {
         let reps = 3;
         let mut best = Duration::MAX;
         let mut cycles = 0;
@@ -37,7 +42,7 @@ fn main() {
             frames = f;
         }
         println!(
-            "  {scene:>14} x{n}: {:>7.1} ms per hour ({:>6.0}x real time), {cycles} cycles, {frames} frames ({:.2} µs per frame)",
+            "  {scene:>18} x{n}: {:>7.1} ms per hour ({:>6.0}x real time), {cycles} cycles, {frames} frames ({:.2} µs per frame)",
             best.as_secs_f64() * 1e3,
             3600.0 / best.as_secs_f64(),
             best.as_secs_f64() * 1e6 / frames as f64
