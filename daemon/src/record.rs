@@ -163,6 +163,15 @@ pub enum Interlock {
         /// Volume counted, m³.
         volume_m3: f64,
     },
+    /// The main line (gauge 5) rose above the tank (gauge 20) while valve
+    /// 21 was open for the return: the line would push mud back into the
+    /// tank.
+    ReturnAgainstLine {
+        /// Tank pressure, gauge 20.
+        tank_pa: f64,
+        /// Line pressure, gauge 5.
+        line_pa: f64,
+    },
     /// Level transmitter 14 below its low-low limit while the return still
     /// ran: level sensor 18 did not end it.
     ReturnBelowLowLow {

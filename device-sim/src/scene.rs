@@ -124,6 +124,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenes/fault-garbage-burst.toml"),
     ),
     (
+        "fault-line-surge-in-return",
+        include_str!("../scenes/fault-line-surge-in-return.toml"),
+    ),
+    (
         "load-saturated-bus",
         include_str!("../scenes/load-saturated-bus.toml"),
     ),

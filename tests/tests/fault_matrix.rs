@@ -195,6 +195,11 @@ const CASES: &[Case] = &[
         reaction: trip("instrument_silent", Some("SG19"), 3600.0, None),
     },
     Case {
+        scene: "fault-line-surge-in-return",
+        what: "the line surges above the tank during the return",
+        reaction: trip("return_against_line", None, 500.0, None),
+    },
+    Case {
         scene: "fault-frames-duplicated",
         what: "30 % of frames arrive twice",
         reaction: Reaction::Tolerated { max_lost: 0 },
@@ -405,6 +410,7 @@ matrix! {
     line_lost_mid_fill => "fault-line-lost-mid-fill",
     fm9_frames_stop => "fault-fm9-frames-stop",
     sg19_heartbeat_stops => "fault-sg19-heartbeat-stops",
+    line_surge_in_return => "fault-line-surge-in-return",
     frames_duplicated => "fault-frames-duplicated",
     frames_reordered => "fault-frames-reordered",
     garbage_burst => "fault-garbage-burst",

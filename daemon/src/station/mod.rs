@@ -130,6 +130,7 @@ const NOT_POWER_LAW_CHI2: f64 = 9.0;
 #[derive(Debug, Clone, Copy, Default)]
 struct Latest {
     p5_pa: Option<f64>,
+    p20_pa: Option<f64>,
     p11_pa: Option<f64>,
     gas_m3_s: Option<f64>,
     /// Level sensor 17's last state (wet: the tank is full to it).
@@ -658,6 +659,30 @@ impl Station {
         }
     }
 
+    /// While the return runs (valve 21 open to the line), the tank must stay
+    /// above the line: a line above the tank (a surge, gauge 5 against
+    /// gauge 20) trips at once, before mud flows back. Whether it tripped.
+    fn check_return_against_line(&mut self, now: Duration) -> bool {
+        let (Phase::Return { .. }, Some(line_pa), Some(tank_pa)) =
+            (&self.phase, self.latest.p5_pa, self.latest.p20_pa)
+        else {
+            return false;
+        };
+        if line_pa < tank_pa {
+            return false;
+        }
+        self.trip(
+            now,
+            Interlock::ReturnAgainstLine { tank_pa, line_pa },
+            format!(
+                "line {:.0} kPa (gauge 5) above the tank {:.0} kPa (gauge 20) during the return",
+                line_pa / 1e3,
+                tank_pa / 1e3
+            ),
+        );
+        true
+    }
+
     fn handle_reading(&mut self, now: Duration, c: Component, reading: Reading, required: bool) {
         let t = secs(now);
         match reading {
@@ -704,7 +729,8 @@ impl Station {
                     .handle_report(now, c, Report::Compressor { running, fault });
             }
             (Component::Gauge5, Reading::Pressure { pressure_pa, .. }) => {
-                self.latest.p5_pa = Some(pressure_pa)
+                self.latest.p5_pa = Some(pressure_pa);
+                self.check_return_against_line(now);
             }
             (Component::GasMeter3, Reading::GasFlow { gas_flow_m3_s, .. }) => {
                 self.latest.gas_m3_s = Some(gas_flow_m3_s);
@@ -810,6 +836,10 @@ impl Station {
                             self.cfg.tank_pressure_max_pa / 1e3
                         ),
                     );
+                    return;
+                }
+                self.latest.p20_pa = Some(pressure_pa);
+                if self.check_return_against_line(now) {
                     return;
                 }
                 match &mut self.phase {
