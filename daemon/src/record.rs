@@ -163,6 +163,12 @@ pub enum Interlock {
         /// Volume counted, m³.
         volume_m3: f64,
     },
+    /// Strain gauge 19 saw the tank lose mass with every valve shut (a
+    /// leak: mud leaving the tank other than through valve 21).
+    TankLeak {
+        /// Mass change, kg/s (negative).
+        mass_rate_kg_s: f64,
+    },
     /// The main line (gauge 5) rose above the tank (gauge 20) while valve
     /// 21 was open for the return: the line would push mud back into the
     /// tank.

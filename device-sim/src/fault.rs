@@ -72,6 +72,9 @@ pub enum FaultKind {
     /// `probability` and goes out 160 ms late, behind newer ones of its
     /// own node.
     FrameReorder(f64),
+    /// `tank_leak`: mud leaves the measuring tank at `value` m³/s (a
+    /// weeping flange or drain valve), whatever the valves do.
+    TankLeak(f64),
     /// `bus_chatter`: other nodes' traffic at `value` frames/s (extended ids,
     /// and standard ids of station slots nobody configured), as a shared
     /// rig bus carries it. Never decoded by a station.
@@ -164,6 +167,7 @@ impl FaultSpec {
             "frame_corruption" => FaultKind::FrameCorruption(probability()?),
             "frame_duplicate" => FaultKind::FrameDuplicate(probability()?),
             "frame_reorder" => FaultKind::FrameReorder(probability()?),
+            "tank_leak" => FaultKind::TankLeak(value()?.max(0.0)),
             "bus_chatter" => FaultKind::BusChatter(rate()?),
             "garbage_burst" => FaultKind::GarbageBurst(rate()?),
             other => return Err(format!("unknown fault kind {other:?}")),

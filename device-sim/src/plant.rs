@@ -761,7 +761,15 @@ impl Rig {
         let q_in = self.fill_flow_m3_s.max(0.0);
         let escape = self.gas.map_or(0.0, |g| self.bubbles_m3 / g.escape_time_s);
         let v_gas_before = self.gas_volume_m3();
-        self.liquid_m3 = (self.liquid_m3 + dt * (q_in * (1.0 - phi) - ret_liq)).max(0.0);
+        let leak_m3_s: f64 = faults
+            .iter()
+            .map(|f| match *f {
+                FaultKind::TankLeak(q) => q,
+                _ => 0.0,
+            })
+            .sum();
+        self.liquid_m3 =
+            (self.liquid_m3 + dt * (q_in * (1.0 - phi) - ret_liq - leak_m3_s)).max(0.0);
         self.bubbles_m3 = (self.bubbles_m3 + dt * (q_in * phi - ret_bub - escape)).max(0.0);
         // An overfilled tank spills through the vent line; it never holds more
         // than it can.

@@ -128,6 +128,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenes/fault-line-surge-in-return.toml"),
     ),
     (
+        "fault-tank-leak",
+        include_str!("../scenes/fault-tank-leak.toml"),
+    ),
+    (
         "load-saturated-bus",
         include_str!("../scenes/load-saturated-bus.toml"),
     ),

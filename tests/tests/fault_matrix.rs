@@ -200,6 +200,11 @@ const CASES: &[Case] = &[
         reaction: trip("return_against_line", None, 500.0, None),
     },
     Case {
+        scene: "fault-tank-leak",
+        what: "the tank leaks 5 mL/s from the start of the weigh",
+        reaction: trip("tank_leak", None, 6_000.0, None),
+    },
+    Case {
         scene: "fault-frames-duplicated",
         what: "30 % of frames arrive twice",
         reaction: Reaction::Tolerated { max_lost: 0 },
@@ -411,6 +416,7 @@ matrix! {
     fm9_frames_stop => "fault-fm9-frames-stop",
     sg19_heartbeat_stops => "fault-sg19-heartbeat-stops",
     line_surge_in_return => "fault-line-surge-in-return",
+    tank_leak => "fault-tank-leak",
     frames_duplicated => "fault-frames-duplicated",
     frames_reordered => "fault-frames-reordered",
     garbage_burst => "fault-garbage-burst",

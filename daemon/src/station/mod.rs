@@ -126,6 +126,11 @@ const STEADY_ABS_LEVEL_M: f64 = 5e-5;
 /// χ²/dof of the power-law fit above which the points are not a power law
 /// (residuals of about 3 standard errors).
 const NOT_POWER_LAW_CHI2: f64 = 9.0;
+/// Span of the weigh's mass trend that the leak check reads, seconds.
+const LEAK_WINDOW_S: f64 = 5.0;
+/// A mass loss faster than this with every valve shut is a leak, kg/s
+/// (1 g/s; gas leaving a sample changes the level, not the mass).
+const LEAK_RATE_KG_S: f64 = 1e-3;
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Latest {
@@ -210,6 +215,9 @@ struct Weigh {
     /// The level over the last `gas_check_s`: falling with the mass settled
     /// means bubbles leaving the sample.
     level_trend: SteadyWindow,
+    /// The mass over the last [`LEAK_WINDOW_S`]: falling with every valve
+    /// shut means a leak.
+    mass_trend: SteadyWindow,
     mass_settled: bool,
 }
 
@@ -920,6 +928,26 @@ impl Station {
                 }
                 Phase::Weigh(w) => {
                     w.mass.push(t, mass_kg);
+                    w.mass_trend.push(t, mass_kg);
+                    if let Some((_, slope, se, span)) = w.mass_trend.trend() {
+                        if span > 0.9 * LEAK_WINDOW_S
+                            && slope < -LEAK_RATE_KG_S
+                            && slope < -4.0 * se
+                            && self.actuators.settled()
+                        {
+                            self.trip(
+                                now,
+                                Interlock::TankLeak {
+                                    mass_rate_kg_s: slope,
+                                },
+                                format!(
+                                    "strain gauge 19: the tank loses {:.1} g/s with every valve shut",
+                                    -slope * 1e3
+                                ),
+                            );
+                            return;
+                        }
+                    }
                     self.try_finish_weigh(now);
                 }
                 _ => {}
@@ -1135,6 +1163,7 @@ impl Station {
             mass: SteadyWindow::new(w),
             level: SteadyWindow::new(w),
             level_trend: SteadyWindow::new(self.cfg.gas_check_s),
+            mass_trend: SteadyWindow::new(LEAK_WINDOW_S),
             mass_settled: false,
         };
         self.set_phase(now, from, Phase::Weigh(Box::new(weigh)), Pattern::SAFE);
