@@ -99,6 +99,16 @@ pub struct StationConfig {
     pub kinetic_energy_flag_fraction: f64,
     /// Level volume and flow-meter volume may differ by this fraction.
     pub volume_mismatch_tolerance: f64,
+    /// Densities outside `density_min_kg_m3..=density_max_kg_m3` are not a
+    /// drilling fluid (a frozen level transmitter, a saturated strain
+    /// gauge): the record gives none and is flagged `density_implausible`.
+    pub density_min_kg_m3: f64,
+    /// See `density_min_kg_m3`.
+    pub density_max_kg_m3: f64,
+    /// From one rest to the next, the tank's mass may change by the mud
+    /// its level says it holds, within this (kg); more means strain gauge 19's
+    /// zero moved: the record gives no density and is flagged `tare_moved`.
+    pub tare_tolerance_kg: f64,
     /// Gauge gain standard uncertainty (relative), type B.
     pub pressure_gain_rel_std: f64,
     /// Flow meter 9 gain standard uncertainty (relative), type B.
@@ -156,6 +166,9 @@ impl Default for StationConfig {
             laminar_reynolds_max: 2100.0,
             kinetic_energy_flag_fraction: 0.05,
             volume_mismatch_tolerance: 0.02,
+            density_min_kg_m3: 500.0,
+            density_max_kg_m3: 3000.0,
+            tare_tolerance_kg: 0.005,
             pressure_gain_rel_std: 5e-4,
             flow_gain_rel_std: 2e-3,
             level_gain_rel_std: 1e-3,
@@ -237,6 +250,15 @@ impl StationConfig {
                 });
             }
         }
+        if !self.density_max_kg_m3.is_finite() || self.density_max_kg_m3 <= self.density_min_kg_m3 {
+            errs.push(ConfigError {
+                field: "density_max_kg_m3",
+                reason: format!(
+                    "must be above density_min_kg_m3 ({} kg/m³), got {}",
+                    self.density_min_kg_m3, self.density_max_kg_m3
+                ),
+            });
+        }
         if self.level_low_low_m >= self.level_high_high_m {
             errs.push(ConfigError {
                 field: "level_low_low_m",
@@ -264,6 +286,8 @@ impl StationConfig {
                 self.kinetic_energy_flag_fraction,
             ),
             ("volume_mismatch_tolerance", self.volume_mismatch_tolerance),
+            ("density_min_kg_m3", self.density_min_kg_m3),
+            ("tare_tolerance_kg", self.tare_tolerance_kg),
         ];
         for (field, v) in non_negative {
             if !(v.is_finite() && v >= 0.0) {

@@ -58,6 +58,14 @@ pub enum Flag {
     GasSuspected,
     /// Frames from the station's instruments were lost during the cycle.
     FramesLost,
+    /// The density came out outside the configured range (a level
+    /// transmitter or strain gauge is wrong): none is given.
+    DensityImplausible,
+    /// Strain gauge 19's zero moved since the last rest (its mass changed
+    /// by more than the mud its level says): no density is given.
+    TareMoved,
+    /// No density could be computed (no level or mass change): none given.
+    NoDensity,
 }
 
 /// One pressure step of the fill.

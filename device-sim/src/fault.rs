@@ -50,6 +50,12 @@ pub enum FaultKind {
     SensorStuck(Component),
     /// `sensor_offset`: `value` added to the reading (SI units).
     SensorOffset(Component, f64),
+    /// `sensor_drift`: the reading's zero drifts at `value` per second (SI
+    /// units per second) from the fault's start.
+    SensorDrift(Component, f64),
+    /// `sensor_saturated`: the reading is pinned at `value` (the top of its
+    /// range), with no fault bit.
+    SensorSaturated(Component, f64),
     /// `sensor_flagged`: the instrument sets the sensor-fault bit of its readings.
     SensorFlagged(Component),
     /// `level_switch_stuck`: LS17/LS18 report `state` (wet = true) whatever the level.
@@ -72,6 +78,10 @@ pub enum FaultKind {
     /// `probability` and goes out 160 ms late, behind newer ones of its
     /// own node.
     FrameReorder(f64),
+    /// `gas_slug`: gas past separator 2 at void fraction `value` in the mud
+    /// that fills the tank (bubbles leave it with a 15 s time constant
+    /// unless the scene's `[gas]` says otherwise).
+    GasSlug(f64),
     /// `tank_leak`: mud leaves the measuring tank at `value` m³/s (a
     /// weeping flange or drain valve), whatever the valves do.
     TankLeak(f64),
@@ -152,6 +162,8 @@ impl FaultSpec {
             "sensor_stuck" => FaultKind::SensorStuck(component()?),
             "sensor_offset" => FaultKind::SensorOffset(component()?, value()?),
             "sensor_flagged" => FaultKind::SensorFlagged(component()?),
+            "sensor_drift" => FaultKind::SensorDrift(component()?, value()?),
+            "sensor_saturated" => FaultKind::SensorSaturated(component()?, value()?),
             "level_switch_stuck" => {
                 let c = component()?;
                 if c.kind() != ComponentKind::LevelSwitch {
@@ -168,6 +180,7 @@ impl FaultSpec {
             "frame_duplicate" => FaultKind::FrameDuplicate(probability()?),
             "frame_reorder" => FaultKind::FrameReorder(probability()?),
             "tank_leak" => FaultKind::TankLeak(value()?.max(0.0)),
+            "gas_slug" => FaultKind::GasSlug(value()?.clamp(0.0, 0.5)),
             "bus_chatter" => FaultKind::BusChatter(rate()?),
             "garbage_burst" => FaultKind::GarbageBurst(rate()?),
             other => return Err(format!("unknown fault kind {other:?}")),
@@ -237,6 +250,21 @@ impl FaultInjector {
     /// The faults with their onsets so far.
     pub fn onsets(&self) -> impl Iterator<Item = (&Fault, Option<Duration>)> + '_ {
         self.faults.iter().zip(self.onsets.iter().copied())
+    }
+
+    /// The drift of `c`'s reading at `now` (SI units): the sum over its
+    /// `sensor_drift` faults in force of rate × time since each began.
+    pub fn drift(&self, now: Duration, slot: StationSlot, c: Component) -> f64 {
+        self.faults
+            .iter()
+            .filter(|f| f.slot == slot && f.active(now))
+            .filter_map(|f| match f.kind {
+                FaultKind::SensorDrift(fc, rate) if fc == c => {
+                    Some(rate * (now - f.at).as_secs_f64())
+                }
+                _ => None,
+            })
+            .sum()
     }
 
     /// The faults in force at `now` for `slot`.

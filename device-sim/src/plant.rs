@@ -34,6 +34,8 @@ pub const STEP: Duration = Duration::from_millis(20);
 /// How long `frame_reorder` holds a frame back: longer than the 100 ms
 /// publish period, so the node's next frame overtakes it.
 const REORDER_HOLD: Duration = Duration::from_millis(160);
+/// How fast a gas slug's bubbles leave the tank in a scene without `[gas]`.
+const GAS_SLUG_ESCAPE_S: f64 = 15.0;
 const STEP_S: f64 = 0.02;
 
 /// What a test or the demo may look at: the rig's true state.
@@ -461,7 +463,16 @@ impl Plant {
                         }
                     })
                     .sum();
-                let reading = inst.measure(inst.stuck.unwrap_or(lagged) + offset);
+                let offset = offset + self.faults.drift(t, self.rigs[ri].slot, c);
+                let inst = &mut self.rigs[ri].instruments[ii];
+                let saturated = faults.iter().find_map(|f| match *f {
+                    FaultKind::SensorSaturated(fc, v) if fc == c => Some(v),
+                    _ => None,
+                });
+                let reading = match saturated {
+                    Some(v) => v,
+                    None => inst.measure(inst.stuck.unwrap_or(lagged) + offset),
+                };
                 let seq = inst.seq;
                 inst.seq = inst.seq.wrapping_add(1);
                 let rig = &self.rigs[ri];
@@ -721,7 +732,11 @@ impl Rig {
         self.p8_pa += a * (target - self.p8_pa);
         // Tube flow through valves 6 and 10.
         let open = ev6.min(self.valve(Component::ValveEv10));
-        let phi = self.gas.map_or(0.0, |g| g.void_fraction);
+        let slug = faults.iter().find_map(|f| match *f {
+            FaultKind::GasSlug(v) => Some(v),
+            _ => None,
+        });
+        let phi = slug.unwrap_or_else(|| self.gas.map_or(0.0, |g| g.void_fraction));
         self.fill_flow_m3_s = if open > 0.0 {
             let tube = self.spec.tube();
             let fluid = if phi > 0.0 {
@@ -759,7 +774,8 @@ impl Rig {
             (ret, 0.0)
         };
         let q_in = self.fill_flow_m3_s.max(0.0);
-        let escape = self.gas.map_or(0.0, |g| self.bubbles_m3 / g.escape_time_s);
+        let escape_time_s = self.gas.map_or(GAS_SLUG_ESCAPE_S, |g| g.escape_time_s);
+        let escape = self.bubbles_m3 / escape_time_s;
         let v_gas_before = self.gas_volume_m3();
         let leak_m3_s: f64 = faults
             .iter()

@@ -132,6 +132,26 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenes/fault-tank-leak.toml"),
     ),
     (
+        "fault-lt14-drift",
+        include_str!("../scenes/fault-lt14-drift.toml"),
+    ),
+    (
+        "fault-lt14-frozen",
+        include_str!("../scenes/fault-lt14-frozen.toml"),
+    ),
+    (
+        "fault-sg19-drift",
+        include_str!("../scenes/fault-sg19-drift.toml"),
+    ),
+    (
+        "fault-sg19-saturated",
+        include_str!("../scenes/fault-sg19-saturated.toml"),
+    ),
+    (
+        "fault-gas-slug",
+        include_str!("../scenes/fault-gas-slug.toml"),
+    ),
+    (
         "load-saturated-bus",
         include_str!("../scenes/load-saturated-bus.toml"),
     ),

@@ -97,11 +97,13 @@ fn gas_carried_past_the_separator_is_flagged() {
     let scene = Scene::load("mud-gas").unwrap();
     let mut h = started(&scene);
     let records = run_cycles(&mut h, 3, 900);
-    // Bubbles add volume but no mass: density reads low, and the station says so.
+    // Bubbles add volume but no mass: density reads low, and the station says
+    // so; where the level and flow-meter volumes disagree it gives none.
     let t = truth(&scene.fluid, 511.0);
-    assert!(records
-        .iter()
-        .all(|r| r.density_kg_m3.unwrap() < t.density_kg_m3));
+    assert!(records.iter().all(|r| r
+        .density_kg_m3
+        .map_or(r.flags.contains(&Flag::VolumeMismatch), |d| d < t
+            .density_kg_m3)));
     assert!(records
         .iter()
         .any(|r| r.flags.contains(&Flag::GasSuspected) || r.flags.contains(&Flag::VolumeMismatch)));

@@ -33,6 +33,12 @@ enum Reaction {
     /// No trip: the cycle in the fault's time carries this flag and no
     /// viscosity.
     Flag(&'static str),
+    /// No trip: the first flagged cycle carries this flag and no density,
+    /// with its viscosity within `mu_tol` (relative) of the truth: the
+    /// instruments at fault are not the flow curve's (1 %), or, for gas,
+    /// the bubbles change the mud (10 %). The fault may last into a later
+    /// rest, so the scene runs four cycles.
+    FlagNoDensity(&'static str, f64),
     /// Nothing to react to: no trip, every cycle's viscosity as without the
     /// fault (bus faults the station must see through), and at most
     /// `max_lost` frames per cycle counted lost (a frame still held back
@@ -205,6 +211,31 @@ const CASES: &[Case] = &[
         reaction: trip("tank_leak", None, 6_000.0, None),
     },
     Case {
+        scene: "fault-lt14-drift",
+        what: "LT14's zero drifts up 0.05 mm/s",
+        reaction: Reaction::FlagNoDensity("volume_mismatch", 0.01),
+    },
+    Case {
+        scene: "fault-lt14-frozen",
+        what: "LT14 frozen from the fill (LS17 works)",
+        reaction: Reaction::FlagNoDensity("volume_mismatch", 0.01),
+    },
+    Case {
+        scene: "fault-sg19-drift",
+        what: "SG19's zero drifts up 0.2 g/s",
+        reaction: Reaction::FlagNoDensity("tare_moved", 0.01),
+    },
+    Case {
+        scene: "fault-sg19-saturated",
+        what: "SG19 pinned at the top of its range, no fault bit",
+        reaction: Reaction::FlagNoDensity("density_implausible", 0.01),
+    },
+    Case {
+        scene: "fault-gas-slug",
+        what: "a gas slug (8 % for 30 s) past the separator in the fill",
+        reaction: Reaction::FlagNoDensity("volume_mismatch", 0.10),
+    },
+    Case {
         scene: "fault-frames-duplicated",
         what: "30 % of frames arrive twice",
         reaction: Reaction::Tolerated { max_lost: 0 },
@@ -235,6 +266,7 @@ fn run(case: &Case) -> Outcome {
     let cycles = match case.reaction {
         Reaction::Trip { .. } => 2,
         Reaction::Flag(_) | Reaction::Tolerated { .. } => 2,
+        Reaction::FlagNoDensity(..) => 4,
     };
     demo::run(
         &DemoOptions {
@@ -259,7 +291,21 @@ fn run(case: &Case) -> Outcome {
         .iter()
         .find(|c| c["flags"].as_array().is_some_and(|f| !f.is_empty()))
         .map(|c| (*c).clone());
-    let recovered = (*cycles.last().expect("a cycle")).clone();
+    // The cycle that must be clean: the last one, or for a flagged fault the
+    // one after the last cycle that carries the flag (the fault has cleared).
+    let recovered = match case.reaction {
+        Reaction::FlagNoDensity(flag, _) => cycles
+            .iter()
+            .rposition(|c| {
+                c["flags"]
+                    .as_array()
+                    .is_some_and(|f| f.contains(&Value::from(flag)))
+            })
+            .and_then(|i| cycles.get(i + 1))
+            .unwrap_or_else(|| panic!("{}: no cycle after the flagged ones", case.scene)),
+        _ => cycles.last().expect("a cycle"),
+    };
+    let recovered = (*recovered).clone();
     let true_viscosity_pa_s = recovered["truth"]["viscosity_pa_s"].as_f64().unwrap();
     Outcome {
         first_fault,
@@ -326,6 +372,30 @@ fn check(case: &Case) -> Outcome {
                 case.scene
             );
             assert!(c["viscosity_pa_s"].is_null(), "no number from it: {c}");
+        }
+        Reaction::FlagNoDensity(flag, mu_tol) => {
+            assert!(
+                o.first_fault.is_none(),
+                "{}: no trip expected: {:?}",
+                case.scene,
+                o.first_fault
+            );
+            let c = o
+                .flagged
+                .as_ref()
+                .unwrap_or_else(|| panic!("{}: no flagged cycle", case.scene));
+            assert!(
+                c["flags"].as_array().unwrap().contains(&Value::from(flag)),
+                "{}: {c}",
+                case.scene
+            );
+            assert!(c["density_kg_m3"].is_null(), "no density from it: {c}");
+            let mu = c["viscosity_pa_s"].as_f64().expect("a viscosity");
+            assert!(
+                (mu / o.true_viscosity_pa_s - 1.0).abs() < mu_tol,
+                "{}: {mu}",
+                case.scene
+            );
         }
         Reaction::Tolerated { max_lost } => {
             assert!(
@@ -417,6 +487,11 @@ matrix! {
     sg19_heartbeat_stops => "fault-sg19-heartbeat-stops",
     line_surge_in_return => "fault-line-surge-in-return",
     tank_leak => "fault-tank-leak",
+    lt14_drift => "fault-lt14-drift",
+    lt14_frozen => "fault-lt14-frozen",
+    sg19_drift => "fault-sg19-drift",
+    sg19_saturated => "fault-sg19-saturated",
+    gas_slug => "fault-gas-slug",
     frames_duplicated => "fault-frames-duplicated",
     frames_reordered => "fault-frames-reordered",
     garbage_burst => "fault-garbage-burst",
@@ -447,6 +522,16 @@ fn table() -> String {
             (None, Reaction::Flag(flag)) => (
                 format!("no trip; cycle flagged `{flag}`, no viscosity"),
                 "fill".into(),
+                "—".into(),
+            ),
+            (None, Reaction::FlagNoDensity(flag, _)) => (
+                format!(
+                    "no trip; cycle {} flagged `{flag}`, no density, viscosity kept",
+                    o.flagged
+                        .as_ref()
+                        .map_or(Value::Null, |c| c["cycle"].clone())
+                ),
+                "weigh".into(),
                 "—".into(),
             ),
             (None, Reaction::Tolerated { max_lost }) => (

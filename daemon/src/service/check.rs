@@ -225,6 +225,18 @@ mod tests {
     }
 
     #[test]
+    fn the_density_range_must_be_a_range() {
+        let errs = check(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\nslot = 0\n\
+             density_min_kg_m3 = 2000.0\ndensity_max_kg_m3 = 900.0\ntare_tolerance_kg = -1.0\n",
+        )
+        .unwrap_err();
+        let keys: Vec<&str> = errs.iter().map(|e| e.key.as_str()).collect();
+        assert!(keys.contains(&"marsh[0].density_max_kg_m3"), "{errs:?}");
+        assert!(keys.contains(&"marsh[0].tare_tolerance_kg"), "{errs:?}");
+    }
+
+    #[test]
     fn a_nul_in_a_comment_is_a_problem_with_a_reason() {
         // Found by the `config` fuzz target: the parser's message was empty.
         let errs = check("interface = \"vcan0\"\n# a\0comment\n").unwrap_err();

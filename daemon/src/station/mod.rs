@@ -274,6 +274,10 @@ pub struct Station {
     actuators: Actuators,
     raised: Vec<String>,
     stop_requested: bool,
+    /// Mass and level at the last rest, for the tare check.
+    last_rest: Option<(f64, f64)>,
+    /// The last density measured.
+    last_density_kg_m3: Option<f64>,
     lost_frames: u64,
     /// Measurements dropped as duplicates or overtaken (not news).
     repeated_frames: u64,
@@ -347,6 +351,8 @@ impl Station {
             actuators,
             raised: Vec::new(),
             stop_requested: false,
+            last_rest: None,
+            last_density_kg_m3: None,
             lost_frames: 0,
             repeated_frames: 0,
             lost_at_fill_start: 0,
@@ -1057,6 +1063,17 @@ impl Station {
             dp_zero_pa: (z.mean(), z.std_of_mean()),
             flow_zero_m3_s: (q.mean(), q.std_of_mean()),
         };
+        // Strain gauge 19's zero: from the last rest to this one the mass
+        // may change only by the mud the level says the tank holds.
+        let mut flags = Vec::new();
+        if let (Some((m0, l0)), Some(rho)) = (self.last_rest, self.last_density_kg_m3) {
+            let unexplained_kg = (m.mean() - m0) - rho * self.cfg.tank_area_m2 * (l.mean() - l0);
+            if unexplained_kg.abs() > self.cfg.tare_tolerance_kg {
+                tracing::warn!(station = %self.cfg.name, unexplained_kg, "strain gauge 19's zero moved since the last rest");
+                flags.push(Flag::TareMoved);
+            }
+        }
+        self.last_rest = Some((m.mean(), l.mean()));
         self.drained = false;
         self.cycle += 1;
         self.lost_at_fill_start = self.lost_frames;
@@ -1071,7 +1088,7 @@ impl Station {
             steady: None,
             steps: Vec::new(),
             finishing: false,
-            flags: Vec::new(),
+            flags,
             volume: FlowVolume::default(),
             gas: Stats::default(),
         };
@@ -1184,6 +1201,9 @@ impl Station {
         }
         let Phase::Weigh(w) = &self.phase else { return };
         let record = self.build_record(now, w);
+        if record.density_kg_m3.is_some() {
+            self.last_density_kg_m3 = record.density_kg_m3;
+        }
         self.out.push_back(Output::Record(Box::new(record)));
         self.transition(now, Phase::Pressurise { drain: false }, Pattern::PRESSURISE);
     }
@@ -1212,6 +1232,21 @@ impl Station {
                 flags.push(Flag::VolumeMismatch);
             }
         }
+        // A density no drilling fluid has is an instrument's fault; a moved
+        // zero, or level and flow meter disagreeing on the volume, make any
+        // density wrong: give none, and say why.
+        let density = match density {
+            _ if flags.contains(&Flag::TareMoved) || flags.contains(&Flag::VolumeMismatch) => None,
+            Some((rho, ..)) if !(cfg.density_min_kg_m3..=cfg.density_max_kg_m3).contains(&rho) => {
+                flags.push(Flag::DensityImplausible);
+                None
+            }
+            None => {
+                flags.push(Flag::NoDensity);
+                None
+            }
+            ok => ok,
+        };
         // Mass settled but the level falling: bubbles leaving the sample. The
         // fall must stand 4 standard errors out of the noise and exceed 0.1 mm.
         if let Some((_, slope, se, span)) = w.level_trend.trend() {
@@ -1303,7 +1338,8 @@ impl Station {
             reference_shear_rate_1_s: cfg.reference_shear_rate_1_s,
             density_kg_m3: density.map(|d| d.0),
             density_std_kg_m3: density.map(|d| d.1),
-            density_flow_meter_kg_m3: (fm_volume > 0.0).then(|| dm / fm_volume),
+            density_flow_meter_kg_m3: (fm_volume > 0.0 && density.is_some())
+                .then(|| dm / fm_volume),
             fill_volume_level_m3: density.map(|d| d.2),
             fill_volume_flow_meter_m3: fm_volume,
             flow_behaviour_n: curve.as_ref().and_then(|c| c.flow_behaviour_n),
