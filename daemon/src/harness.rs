@@ -42,6 +42,8 @@ pub struct Harness {
     sent: Vec<(Duration, CanFrame)>,
     frames_on_bus: u64,
     bus_down: bool,
+    /// The scene's `bus_off` fault is in force.
+    bus_off: bool,
     frames_lost_to_outage: u64,
 }
 
@@ -67,6 +69,7 @@ impl Harness {
             sent: Vec::new(),
             frames_on_bus: 0,
             bus_down: false,
+            bus_off: false,
             frames_lost_to_outage: 0,
         })
     }
@@ -137,7 +140,9 @@ impl Harness {
     fn pump(&mut self) {
         while let Some(out) = self.stations.poll_output() {
             match out {
-                Output::Transmit(_) if self.bus_down => self.frames_lost_to_outage += 1,
+                Output::Transmit(_) if self.bus_down || self.bus_off => {
+                    self.frames_lost_to_outage += 1
+                }
                 Output::Transmit(f) => {
                     self.log_frame(f);
                     self.sent.push((self.now, f));
@@ -158,9 +163,20 @@ impl Harness {
         let t_station = self.stations.poll_timeout().filter(|&d| d > self.now);
         let t = t_station.map_or(t_plant, |s| s.min(t_plant)).max(self.now);
         self.now = t;
+        // A scene's bus-off: the controller reports it and nothing crosses.
+        let off = self.plant.bus_off(t);
+        if off != self.bus_off {
+            self.bus_off = off;
+            if off {
+                self.stations.handle_bus_lost(t, "bus_off");
+            } else {
+                self.stations.handle_bus_restored(t);
+            }
+            self.pump();
+        }
         self.plant.handle_timeout(t);
         while let Some(f) = self.plant.poll_transmit() {
-            if self.bus_down {
+            if self.bus_down || self.bus_off {
                 self.frames_lost_to_outage += 1;
                 continue;
             }

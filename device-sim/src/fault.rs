@@ -85,6 +85,10 @@ pub enum FaultKind {
     /// `tank_leak`: mud leaves the measuring tank at `value` m³/s (a
     /// weeping flange or drain valve), whatever the valves do.
     TankLeak(f64),
+    /// `bus_off`: the station's CAN controller goes bus-off (too many
+    /// errors): nothing crosses in either direction, and the transport
+    /// reports `bus_off` to the station, as SocketCAN's error frame does.
+    BusOff,
     /// `bus_chatter`: other nodes' traffic at `value` frames/s (extended ids,
     /// and standard ids of station slots nobody configured), as a shared
     /// rig bus carries it. Never decoded by a station.
@@ -180,6 +184,7 @@ impl FaultSpec {
             "frame_duplicate" => FaultKind::FrameDuplicate(probability()?),
             "frame_reorder" => FaultKind::FrameReorder(probability()?),
             "tank_leak" => FaultKind::TankLeak(value()?.max(0.0)),
+            "bus_off" => FaultKind::BusOff,
             "gas_slug" => FaultKind::GasSlug(value()?.clamp(0.0, 0.5)),
             "bus_chatter" => FaultKind::BusChatter(rate()?),
             "garbage_burst" => FaultKind::GarbageBurst(rate()?),
@@ -313,6 +318,13 @@ impl FaultInjector {
                 _ => None,
             })
             .sum()
+    }
+
+    /// Whether a `bus_off` fault is in force now.
+    pub fn bus_off(&self, now: Duration) -> bool {
+        self.faults
+            .iter()
+            .any(|f| f.kind == FaultKind::BusOff && f.active(now))
     }
 
     /// Whether a frame on the bus is lost now.

@@ -404,6 +404,12 @@ impl Plant {
         }
     }
 
+    /// Whether the station's controller is bus-off now (a `bus_off` fault):
+    /// the harness takes the bus away while it is.
+    pub fn bus_off(&self, now: Duration) -> bool {
+        self.faults.bus_off(now)
+    }
+
     /// Every scheduled fault with the simulated time it first made the
     /// plant differ from a sound one (`None`: not yet). A station's reaction
     /// time to a fault is measured from here.

@@ -152,6 +152,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         include_str!("../scenes/fault-gas-slug.toml"),
     ),
     (
+        "fault-bus-off",
+        include_str!("../scenes/fault-bus-off.toml"),
+    ),
+    (
         "load-saturated-bus",
         include_str!("../scenes/load-saturated-bus.toml"),
     ),

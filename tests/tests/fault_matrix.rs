@@ -236,6 +236,11 @@ const CASES: &[Case] = &[
         reaction: Reaction::FlagNoDensity("volume_mismatch", 0.10),
     },
     Case {
+        scene: "fault-bus-off",
+        what: "the station's CAN controller bus-off for 10 s mid-fill",
+        reaction: trip("bus_lost", None, 100.0, None),
+    },
+    Case {
         scene: "fault-frames-duplicated",
         what: "30 % of frames arrive twice",
         reaction: Reaction::Tolerated { max_lost: 0 },
@@ -492,6 +497,7 @@ matrix! {
     sg19_drift => "fault-sg19-drift",
     sg19_saturated => "fault-sg19-saturated",
     gas_slug => "fault-gas-slug",
+    bus_off => "fault-bus-off",
     frames_duplicated => "fault-frames-duplicated",
     frames_reordered => "fault-frames-reordered",
     garbage_burst => "fault-garbage-burst",
