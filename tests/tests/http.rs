@@ -177,6 +177,20 @@ fn wait_status(
 }
 
 /// Collect `/events` (server-sent events) on a thread: `(event, id, data)`.
+/// `/status` once both stations of the demo have measured at least once.
+fn wait_each_station_measured(addr: SocketAddr) -> Value {
+    wait_status(
+        addr,
+        "a measurement of each station",
+        Duration::from_secs(120),
+        |st| {
+            ["marsh-1", "helical-1"]
+                .iter()
+                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
+        },
+    )
+}
+
 fn subscribe(addr: SocketAddr) -> std::sync::mpsc::Receiver<(String, i64, String)> {
     let (tx, rx) = std::sync::mpsc::channel();
     let mut s = TcpStream::connect(addr).expect("connect");
@@ -213,16 +227,7 @@ fn the_endpoints_of_a_cycling_station() {
     assert_eq!(get(addr, "/readyz").code, 200);
 
     // Both stations measure; /status has what the issue lists.
-    let st = wait_status(
-        addr,
-        "a measurement of each station",
-        Duration::from_secs(120),
-        |st| {
-            ["marsh-1", "helical-1"]
-                .iter()
-                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
-        },
-    );
+    let st = wait_each_station_measured(addr);
     for name in ["marsh-1", "helical-1"] {
         let s = station(&st, name);
         assert!(s["phase"].is_string(), "{s}");
@@ -460,16 +465,7 @@ fn the_status_page_renders_in_headless_chromium() {
     }
     let d = demo("page");
     let addr = d.addr;
-    wait_status(
-        addr,
-        "a measurement of each station",
-        Duration::from_secs(120),
-        |st| {
-            ["marsh-1", "helical-1"]
-                .iter()
-                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
-        },
-    );
+    wait_each_station_measured(addr);
     let page = get(addr, "/");
     assert_eq!(page.code, 200);
     assert!(page

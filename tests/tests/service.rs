@@ -41,19 +41,6 @@ fn demo(dir: &Path) -> Proc {
     p
 }
 
-/// The stdout lines that carry a store id, with the id.
-fn reported(p: &Proc) -> Vec<(i64, String)> {
-    p.lines
-        .lock()
-        .unwrap()
-        .iter()
-        .filter_map(|l| {
-            let v: Value = serde_json::from_str(l).ok()?;
-            Some((v["id"].as_i64()?, l.clone()))
-        })
-        .collect()
-}
-
 /// Wait until the reader thread has seen the end of a dead child's stdout.
 fn drain(p: &Proc) {
     let mut n = usize::MAX;
@@ -96,7 +83,7 @@ fn sigkill_at_random_moments_loses_nothing_duplicates_nothing_restarts_safe() {
             println!(
                 "service: SIGKILL {round} at {after_s:.2} s after ready, marsh-1 in {}, {} lines reported",
                 last_phase.as_deref().unwrap_or("-"),
-                reported(&p).len()
+                p.reported().len()
             );
         } else {
             p.wait_for(
@@ -120,7 +107,7 @@ fn sigkill_at_random_moments_loses_nothing_duplicates_nothing_restarts_safe() {
                 );
             }
         }
-        runs.push(reported(&p));
+        runs.push(p.reported());
     }
 
     let conn = open_reader(&dir).expect("the store is there");

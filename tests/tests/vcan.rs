@@ -554,16 +554,7 @@ fn sigkill_while_pressurised_then_restart_commands_safe_first() {
     let _ = first.child.wait();
     let restarted_at = unix_s(SystemTime::now());
     std::thread::sleep(Duration::from_millis(300));
-    let reported_before: Vec<(i64, String)> = first
-        .lines
-        .lock()
-        .unwrap()
-        .iter()
-        .filter_map(|l| {
-            let v: Value = serde_json::from_str(l).ok()?;
-            Some((v["id"].as_i64()?, l.clone()))
-        })
-        .collect();
+    let reported_before = first.reported();
     println!("vcan: SIGKILL rheod while pressurised; restarting");
     let mut second = rheod(&config);
     let phase = second.wait_for("the first phase", Duration::from_secs(30), |v| {

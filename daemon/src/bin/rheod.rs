@@ -97,6 +97,21 @@ const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
 
 /// `rheod demo --http ADDR`: the service — the same loop, store and
 /// endpoints as `rheod run` — against the simulated rig on an in-process bus.
+/// The config's stations (the helical ones build their duct tables here,
+/// before the bus) and the one-thread runtime of the loop.
+fn stations_and_runtime(
+    cfg: &RunConfig,
+) -> Result<(rheod::StationSet, tokio::runtime::Runtime), String> {
+    let set = cfg
+        .stations(std::time::Duration::ZERO)
+        .map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| format!("tokio runtime: {e}"))?;
+    Ok((set, rt))
+}
+
 fn service_demo(f: &Flags) -> Result<(), String> {
     let mut cfg = match f.get("--config") {
         Some(p) => RunConfig::load(std::path::Path::new(p)).map_err(|e| e.to_string())?,
@@ -112,13 +127,7 @@ fn service_demo(f: &Flags) -> Result<(), String> {
     let helical_scene =
         device_sim::Scene::load(f.get("--helical-scene").unwrap_or("quick-helical"))
             .map_err(|e| e.to_string())?;
-    let set = cfg
-        .stations(std::time::Duration::ZERO)
-        .map_err(|e| e.to_string())?;
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| format!("tokio runtime: {e}"))?;
+    let (set, rt) = stations_and_runtime(&cfg)?;
     rt.block_on(async {
         let bus = transport::MemoryBus::new();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -191,14 +200,7 @@ fn run(args: &[String]) -> Result<(), String> {
             }
             let path = f.get("--config").unwrap_or("/etc/rheod/rheod.toml");
             let cfg = RunConfig::load(std::path::Path::new(path)).map_err(|e| e.to_string())?;
-            // The helical stations build their duct tables here, before the bus.
-            let set = cfg
-                .stations(std::time::Duration::ZERO)
-                .map_err(|e| e.to_string())?;
-            let rt = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-                .map_err(|e| format!("tokio runtime: {e}"))?;
+            let (set, rt) = stations_and_runtime(&cfg)?;
             rt.block_on(async {
                 let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
                     .map_err(|e| e.to_string())?;

@@ -70,6 +70,20 @@ impl Proc {
         }
     }
 
+    /// The stdout lines that carry a store id (what the service reported
+    /// and committed), with their ids, in order.
+    pub fn reported(&self) -> Vec<(i64, String)> {
+        self.lines
+            .lock()
+            .unwrap()
+            .iter()
+            .filter_map(|l| {
+                let v: Value = serde_json::from_str(l).ok()?;
+                Some((v["id"].as_i64()?, l.clone()))
+            })
+            .collect()
+    }
+
     pub fn json(&self) -> Vec<Value> {
         self.lines
             .lock()
