@@ -321,6 +321,26 @@ fn run(case: &Case) -> Outcome {
     }
 }
 
+/// No trip, and the first flagged cycle carries `flag`: that cycle.
+fn flagged_without_trip<'a>(case: &Case, o: &'a Outcome, flag: &str) -> &'a Value {
+    assert!(
+        o.first_fault.is_none(),
+        "{}: no trip expected: {:?}",
+        case.scene,
+        o.first_fault
+    );
+    let c = o
+        .flagged
+        .as_ref()
+        .unwrap_or_else(|| panic!("{}: no flagged cycle", case.scene));
+    assert!(
+        c["flags"].as_array().unwrap().contains(&Value::from(flag)),
+        "{}: {c}",
+        case.scene
+    );
+    c
+}
+
 fn check(case: &Case) -> Outcome {
     let o = run(case);
     match case.reaction {
@@ -361,39 +381,11 @@ fn check(case: &Case) -> Outcome {
             assert_safe(&h, stuck);
         }
         Reaction::Flag(flag) => {
-            assert!(
-                o.first_fault.is_none(),
-                "{}: no trip expected: {:?}",
-                case.scene,
-                o.first_fault
-            );
-            let c = o
-                .flagged
-                .as_ref()
-                .unwrap_or_else(|| panic!("{}: no flagged cycle", case.scene));
-            assert!(
-                c["flags"].as_array().unwrap().contains(&Value::from(flag)),
-                "{}: {c}",
-                case.scene
-            );
+            let c = flagged_without_trip(case, &o, flag);
             assert!(c["viscosity_pa_s"].is_null(), "no number from it: {c}");
         }
         Reaction::FlagNoDensity(flag, mu_tol) => {
-            assert!(
-                o.first_fault.is_none(),
-                "{}: no trip expected: {:?}",
-                case.scene,
-                o.first_fault
-            );
-            let c = o
-                .flagged
-                .as_ref()
-                .unwrap_or_else(|| panic!("{}: no flagged cycle", case.scene));
-            assert!(
-                c["flags"].as_array().unwrap().contains(&Value::from(flag)),
-                "{}: {c}",
-                case.scene
-            );
+            let c = flagged_without_trip(case, &o, flag);
             assert!(c["density_kg_m3"].is_null(), "no density from it: {c}");
             let mu = c["viscosity_pa_s"].as_f64().expect("a viscosity");
             assert!(

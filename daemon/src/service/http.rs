@@ -67,7 +67,7 @@ pub const CONTROL_PER_S: f64 = 2.0;
 /// The counters behind the bounds above; one per server.
 #[derive(Debug)]
 pub struct Limits {
-    in_flight: std::sync::atomic::AtomicUsize,
+    in_flight: Arc<std::sync::atomic::AtomicUsize>,
     event_streams: Arc<std::sync::atomic::AtomicUsize>,
     /// Tokens left and when they were counted.
     control: std::sync::Mutex<(f64, std::time::Instant)>,
@@ -105,8 +105,20 @@ impl Limits {
     }
 }
 
-/// Decrements a counter when dropped.
+/// One of at most `max` places, counted in a shared counter and given back
+/// when dropped (also when a handler panics).
 struct Held(Arc<std::sync::atomic::AtomicUsize>);
+
+impl Held {
+    /// A place, or `None` when all `max` are taken.
+    fn take(counter: &Arc<std::sync::atomic::AtomicUsize>, max: usize) -> Option<Held> {
+        if counter.fetch_add(1, Ordering::SeqCst) >= max {
+            counter.fetch_sub(1, Ordering::SeqCst);
+            return None;
+        }
+        Some(Held(counter.clone()))
+    }
+}
 
 impl Drop for Held {
     fn drop(&mut self) {
@@ -159,13 +171,11 @@ async fn guard(
             format!("request bodies are at most {MAX_BODY_BYTES} bytes, with a Content-Length"),
         );
     }
-    if s.limits.in_flight.fetch_add(1, Ordering::SeqCst) >= MAX_IN_FLIGHT {
-        s.limits.in_flight.fetch_sub(1, Ordering::SeqCst);
-        return busy(StatusCode::SERVICE_UNAVAILABLE, "too many requests at once");
+    if let Some(_held) = Held::take(&s.limits.in_flight, MAX_IN_FLIGHT) {
+        next.run(req).await
+    } else {
+        busy(StatusCode::SERVICE_UNAVAILABLE, "too many requests at once")
     }
-    let r = next.run(req).await;
-    s.limits.in_flight.fetch_sub(1, Ordering::SeqCst);
-    r
 }
 
 /// The router.
@@ -506,16 +516,13 @@ fn csv_response(entries: &[Entry]) -> Response {
 }
 
 async fn events(State(s): State<AppState>) -> Response {
-    let streams = s.limits.event_streams.clone();
-    if streams.fetch_add(1, Ordering::SeqCst) >= MAX_EVENT_STREAMS {
-        streams.fetch_sub(1, Ordering::SeqCst);
+    // Held by the stream: the count drops when the client goes.
+    let Some(held) = Held::take(&s.limits.event_streams, MAX_EVENT_STREAMS) else {
         return busy(
             StatusCode::SERVICE_UNAVAILABLE,
             "too many /events streams open",
         );
-    }
-    // Held by the stream: the count drops when the client goes.
-    let held = Held(streams);
+    };
     let rx = s.shared.events.subscribe();
     let stream = futures_util::stream::unfold((rx, held), |(mut rx, held)| async move {
         loop {
