@@ -498,7 +498,7 @@ pub async fn run_stations<T: Transport>(
         set.handle_frame(t, &f);
         sink.frame(t, &f);
     }
-    drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
+    drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
     let mut ticker = tokio::time::interval(TICK);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -559,7 +559,7 @@ pub async fn run_stations<T: Transport>(
                 }
                 None => control = None,
             },
-            _ = ticker.tick() => sink.tick(&set, clock.now(), bus.stats())?,
+            _ = ticker.tick() => sink.tick(&set, clock.peek(), bus.stats())?,
             () = sleep_until(deadline) => {
                 let c0 = std::time::Instant::now();
                 if let Some(d) = deadline {
@@ -570,7 +570,7 @@ pub async fn run_stations<T: Transport>(
             }
         }
         sink.computed(took);
-        drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
+        drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
     }
     summary.bus = bus.stats();
     Ok(summary)
@@ -603,9 +603,20 @@ impl StationClock {
         }
     }
 
+    /// Time for a call into the cores (a timer, a command): from here on no
+    /// frame is timed earlier.
     fn now(&mut self) -> Duration {
         self.last = self.epoch.elapsed().max(self.last);
         self.last
+    }
+
+    /// Time for reports only: does not move the cores' clock. Frames queued
+    /// behind a report keep their kernel timestamps; with `now` here they
+    /// were all timed at the moment the report was written, later than they
+    /// arrived (and a replay of the recording, timed by those timestamps,
+    /// saw a different timeline from the original's).
+    fn peek(&self) -> Duration {
+        self.epoch.elapsed().max(self.last)
     }
 
     fn frame_time(&mut self, at: Option<std::time::SystemTime>) -> Duration {
@@ -720,5 +731,20 @@ mod tests {
         assert!(late >= behind);
         // Timers do not see the wall clock at all.
         assert!(clock.now() >= late && clock.now() < Duration::from_secs(1));
+    }
+
+    #[test]
+    fn a_report_does_not_move_the_frames_timeline() {
+        use std::time::SystemTime;
+        let mut clock = StationClock::new(None, Duration::ZERO);
+        let queued = SystemTime::now();
+        std::thread::sleep(Duration::from_millis(30));
+        // Writing a report between two frames: the second keeps its time.
+        let _ = clock.peek();
+        let t = clock.frame_time(Some(queued));
+        assert!(t < Duration::from_millis(25), "{t:?}: timed at the report");
+        // A timer does move it: no frame may be timed before a call made.
+        let timer = clock.now();
+        assert!(clock.frame_time(Some(queued)) >= timer);
     }
 }
