@@ -1,0 +1,839 @@
+//! Measurement period against measurement accuracy, for both stations, on the
+//! deterministic harness with the scenes' seeded sensor noise.
+//!
+//! Marsh funnel: every combination of fill volume (the height of level sensor
+//! LS17 on tank 15), number of pressure steps of control valve CV7, length of
+//! a step's steady data, and settling time (the rest's minimum and the gas
+//! check after the weigh), for water, oil and two muds. Helical channel: every
+//! combination of the number of valve-8 openings, their spacing (the sweep's
+//! shape) and the length of one point, for a Newtonian oil and two muds.
+//!
+//! For each setting and fluid, `SEEDS` seeds of the noise, each run for
+//! `CYCLES` measurements: the period (median gap between records) and the
+//! median and 95th percentile of the absolute errors against the sim's truth.
+//! A measurement that does not give a value counts as missing.
+//!
+//! Writes `docs/sweep-marsh.csv`, `docs/sweep-helical.csv` and the charts
+//! `docs/sweep-marsh.svg`, `docs/sweep-helical.svg`, and prints the fastest
+//! setting that meets the accuracy targets for every fluid.
+//!
+//! `cargo bench -p rheod --bench sweep` (about 4 min on 2 cores);
+//! `SWEEP_SEEDS=4 cargo bench -p rheod --bench sweep` for a quick look.
+
+use device_sim::fluid::Rheology;
+use device_sim::Scene;
+use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth};
+use rheod::harness::Harness;
+use rheod::helical::{HelicalConfig, HelicalStation};
+use rheod::multi::{AnyStation, StationSet};
+use rheod::{OperatorCommand, StationConfig};
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// Accuracy targets a recommended setting must meet for every fluid (95th
+/// percentile of the absolute error, every measurement giving its values).
+const MARSH_VISCOSITY_P95_PCT: f64 = 1.0;
+const MARSH_N_P95: f64 = 0.02;
+const MARSH_K_P95_PCT: f64 = 5.0;
+const MARSH_DENSITY_P95_PCT: f64 = 0.2;
+const HELICAL_N_P95: f64 = 0.02;
+const HELICAL_M_P95_PCT: f64 = 5.0;
+
+/// A recommended setting keeps every p95 within this fraction of its target:
+/// the 95th percentile of 100 cycles is itself uncertain by about ±20 %.
+const HEADROOM: f64 = 0.8;
+/// Periods within this fraction of the fastest count as a tie; the tie goes
+/// to the setting with the most headroom.
+const TIE: f64 = 0.02;
+
+/// A recommended setting keeps the model check: the Marsh station's χ² test
+/// of the power law needs three steps, the helical fit's curvature needs four
+/// distinct flows (two parameters and two degrees of freedom left). Settings
+/// with fewer are swept and charted, not recommended.
+const MIN_STEPS_RECOMMENDED: usize = 3;
+const MIN_OPENINGS_RECOMMENDED: usize = 4;
+
+const MARSH_FLUIDS: [&str; 4] = ["water", "oil", "mud-power-law", "mud-suspension"];
+const HELICAL_FLUIDS: [&str; 3] = ["helical-oil", "helical-mud", "helical-mud-n0.7"];
+
+/// Level sensor LS17 heights (m); tank 15 is 5e-3 m², LS18 at 0.03 m.
+const LS17_M: [f64; 3] = [0.06, 0.09, 0.12];
+const STEPS: [usize; 3] = [2, 3, 4];
+const STEP_S: [f64; 4] = [2.0, 3.0, 4.0, 8.0];
+/// Not 2.0: a rest as long as the 2 s steadiness window would end at the very
+/// sample that first fills it, which a replay timed a few ms differently can
+/// see one sample later.
+const SETTLE_S: [f64; 3] = [2.5, 4.0, 8.0];
+
+const OPENINGS: [usize; 4] = [3, 4, 6, 8];
+const SHAPES: [&str; 3] = ["geometric", "linear", "hand"];
+/// The hand-made sweep of the first helical stations (the default before this
+/// sweep), thinned by `openings` keeping both ends.
+const HAND_MADE_PCT: [f64; 8] = [100.0, 45.0, 30.0, 22.0, 16.0, 12.0, 9.0, 7.0];
+const POINT_S: [f64; 3] = [1.0, 2.0, 4.0];
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct MarshSetting {
+    ls17_m: f64,
+    steps: usize,
+    step_s: f64,
+    settle_s: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct HelicalSetting {
+    openings: usize,
+    shape: &'static str,
+    point_s: f64,
+}
+
+/// Median and 95th percentile (nearest rank) of absolute values.
+fn median_p95(mut v: Vec<f64>) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    v.iter_mut().for_each(|x| *x = x.abs());
+    v.sort_by(f64::total_cmp);
+    let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+    (rank(0.5), rank(0.95))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// `count` setpoints spaced geometrically from `first` to `last`.
+fn geometric(first: f64, last: f64, count: usize) -> Vec<f64> {
+    if count == 1 {
+        return vec![last];
+    }
+    (0..count)
+        .map(|i| first * (last / first).powf(i as f64 / (count - 1) as f64))
+        .collect()
+}
+
+fn linear(first: f64, last: f64, count: usize) -> Vec<f64> {
+    (0..count)
+        .map(|i| first + (last - first) * i as f64 / (count - 1) as f64)
+        .collect()
+}
+
+fn marsh_config(scene: &Scene, s: &MarshSetting) -> StationConfig {
+    let mut cfg = station_config_for(scene, 0);
+    let first = scene.station.fill_steps_pa[0];
+    let last = *scene.station.fill_steps_pa.last().expect("scene has steps");
+    cfg.fill_steps_pa = geometric(first, last, s.steps);
+    cfg.step_steady_s = s.step_s;
+    cfg.steady_window_s = cfg.steady_window_s.min(s.step_s);
+    cfg.rest_min_s = s.settle_s;
+    cfg.gas_check_s = s.settle_s;
+    cfg
+}
+
+fn marsh_scene(fluid: &str, s: &MarshSetting, seed: u64) -> Scene {
+    let mut scene = Scene::load(fluid).expect("built-in scene");
+    scene.seed = seed;
+    scene.rig.high_level_m = s.ls17_m;
+    scene
+}
+
+/// One row of the Marsh CSV.
+struct MarshRow {
+    setting: MarshSetting,
+    fluid: &'static str,
+    period_s: f64,
+    first_s: f64,
+    measured: usize,
+    missing: usize,
+    /// (median, p95) of |error|: viscosity %, n, K %, density %.
+    errors: [(f64, f64); 4],
+}
+
+fn run_marsh(fluid: &'static str, s: MarshSetting, seeds: u64, cycles: usize) -> MarshRow {
+    let mut errs: [Vec<f64>; 4] = Default::default();
+    let mut gaps = Vec::new();
+    let mut firsts = Vec::new();
+    let mut missing = 0;
+    let mut measured = 0;
+    for seed in 0..seeds {
+        let scene = marsh_scene(fluid, &s, 1000 + seed);
+        let cfg = marsh_config(&scene, &s);
+        let mut h = Harness::new(&scene, vec![cfg]).expect("valid sweep config");
+        h.command(OperatorCommand::Start);
+        let limit = Duration::from_secs(1200 * cycles as u64);
+        while h.records().len() < cycles && h.now() < limit {
+            h.step();
+        }
+        let records = h.records();
+        missing += cycles - records.len().min(cycles);
+        let t = truth(
+            &scene.fluid,
+            records
+                .first()
+                .map_or(511.0, |r| r.reference_shear_rate_1_s),
+        );
+        for (i, r) in records.iter().enumerate() {
+            measured += 1;
+            if i == 0 {
+                firsts.push(r.finished_s);
+            } else {
+                gaps.push(r.finished_s - records[i - 1].finished_s);
+            }
+            let values = [
+                r.viscosity_pa_s
+                    .map(|v| 100.0 * (v / t.viscosity_pa_s - 1.0)),
+                r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+                r.consistency_k_pa_sn
+                    .map(|k| 100.0 * (k / t.consistency_k_pa_sn - 1.0)),
+                r.density_kg_m3.map(|d| 100.0 * (d / t.density_kg_m3 - 1.0)),
+            ];
+            if values.iter().any(Option::is_none) {
+                missing += 1;
+            }
+            for (e, v) in errs.iter_mut().zip(values) {
+                if let Some(v) = v {
+                    e.push(v);
+                }
+            }
+        }
+    }
+    MarshRow {
+        setting: s,
+        fluid,
+        period_s: median(gaps),
+        first_s: median(firsts),
+        measured,
+        missing,
+        errors: errs.map(median_p95),
+    }
+}
+
+fn helical_scene(fluid: &str, seed: u64) -> Scene {
+    let (base, n, m) = match fluid {
+        // A thinner, less shear-thinning mud than helical-mud's n = 0.5.
+        "helical-mud-n0.7" => ("helical-mud", Some(0.7), Some(0.2)),
+        other => (other, None, None),
+    };
+    let mut scene = Scene::load(base).expect("built-in scene");
+    scene.seed = seed;
+    if let (Some(n), Some(m)) = (n, m) {
+        scene.fluid.rheology = Rheology::PowerLaw {
+            consistency_k_pa_sn: m,
+            flow_behaviour_n: n,
+        };
+    }
+    scene
+}
+
+/// Valve-8 openings (%) of a setting, to 0.1 %: from fully open down to 7 %.
+fn openings(s: &HelicalSetting) -> Vec<f64> {
+    let (first, last) = (100.0, 7.0);
+    let raw = match s.shape {
+        "geometric" => geometric(first, last, s.openings),
+        "linear" => linear(first, last, s.openings),
+        _ => {
+            let h = &HAND_MADE_PCT;
+            (0..s.openings)
+                .map(|i| h[(i * (h.len() - 1) + (s.openings - 1) / 2) / (s.openings - 1)])
+                .collect()
+        }
+    };
+    raw.into_iter().map(|p| (p * 10.0).round() / 10.0).collect()
+}
+
+fn helical_config(scene: &Scene, s: &HelicalSetting) -> HelicalConfig {
+    let mut cfg = helical_config_for(scene, 0);
+    cfg.sweep_openings_pct = openings(s);
+    cfg.point_s = s.point_s;
+    cfg
+}
+
+struct HelicalRow {
+    setting: HelicalSetting,
+    fluid: &'static str,
+    period_s: f64,
+    measured: usize,
+    missing: usize,
+    /// (median, p95) of |error|: n, M %.
+    errors: [(f64, f64); 2],
+}
+
+fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: usize) -> HelicalRow {
+    let mut errs: [Vec<f64>; 2] = Default::default();
+    let mut gaps = Vec::new();
+    let mut missing = 0;
+    let mut measured = 0;
+    for seed in 0..seeds {
+        let scene = helical_scene(fluid, 2000 + seed);
+        let cfg = helical_config(&scene, &s);
+        let station = HelicalStation::new(cfg, Duration::ZERO).expect("valid sweep config");
+        let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
+            .expect("one station");
+        let mut h = Harness::with_stations(&scene, set).expect("harness");
+        h.command(OperatorCommand::Start);
+        let limit = Duration::from_secs(600 * intervals as u64);
+        while h.intervals().len() < intervals && h.now() < limit {
+            h.step();
+        }
+        let records = h.intervals();
+        missing += intervals - records.len().min(intervals);
+        let t = helical_truth(&scene.fluid, 511.0);
+        for (i, r) in records.iter().enumerate() {
+            measured += 1;
+            if i > 0 {
+                gaps.push(r.finished_s - records[i - 1].finished_s);
+            }
+            let values = [
+                r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+                r.consistency_m_pa_sn
+                    .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
+            ];
+            if values.iter().any(Option::is_none) {
+                missing += 1;
+            }
+            for (e, v) in errs.iter_mut().zip(values) {
+                if let Some(v) = v {
+                    e.push(v);
+                }
+            }
+        }
+    }
+    HelicalRow {
+        setting: s,
+        fluid,
+        period_s: median(gaps),
+        measured,
+        missing,
+        errors: errs.map(median_p95),
+    }
+}
+
+/// Run `jobs` on every core, keeping the input order.
+fn parallel<J: Sync, R: Send>(jobs: &[J], f: impl Fn(&J) -> R + Sync) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(job) = jobs.get(i) else { break };
+                let r = f(job);
+                out.lock().expect("no worker panicked")[i] = Some(r);
+            });
+        }
+    });
+    out.into_inner()
+        .expect("no worker panicked")
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
+/// The largest p95/target ratio over the fluids (infinite if a measurement
+/// gave no value).
+fn marsh_worst(rows: &[MarshRow]) -> f64 {
+    let targets = [
+        MARSH_VISCOSITY_P95_PCT,
+        MARSH_N_P95,
+        MARSH_K_P95_PCT,
+        MARSH_DENSITY_P95_PCT,
+    ];
+    rows.iter()
+        .map(|r| {
+            if r.missing > 0 {
+                f64::INFINITY
+            } else {
+                worst(&r.errors, &targets)
+            }
+        })
+        .fold(0.0, f64::max)
+}
+
+fn helical_worst(rows: &[HelicalRow]) -> f64 {
+    let targets = [HELICAL_N_P95, HELICAL_M_P95_PCT];
+    rows.iter()
+        .map(|r| {
+            if r.missing > 0 {
+                f64::INFINITY
+            } else {
+                worst(&r.errors, &targets)
+            }
+        })
+        .fold(0.0, f64::max)
+}
+
+fn worst(errors: &[(f64, f64)], targets: &[f64]) -> f64 {
+    errors
+        .iter()
+        .zip(targets)
+        .map(|(e, t)| {
+            if e.1.is_finite() {
+                e.1 / t
+            } else {
+                f64::INFINITY
+            }
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The recommended setting among `(period, worst ratio, index)`: the fastest
+/// within `HEADROOM`, ties (within `TIE`) to the most headroom.
+fn recommend(candidates: &[(f64, f64, usize)]) -> Option<(f64, f64, usize)> {
+    let ok: Vec<_> = candidates
+        .iter()
+        .copied()
+        .filter(|c| c.1 <= HEADROOM && c.0.is_finite())
+        .collect();
+    let fastest = ok.iter().map(|c| c.0).fold(f64::INFINITY, f64::min);
+    ok.into_iter()
+        .filter(|c| c.0 <= fastest * (1.0 + TIE))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+fn main() {
+    let seeds: u64 = std::env::var("SWEEP_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20);
+    let only = std::env::var("SWEEP_ONLY").unwrap_or_default();
+    let docs = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs");
+    let t0 = Instant::now();
+
+    if only.is_empty() || only == "marsh" {
+        let mut jobs = Vec::new();
+        for &ls17_m in &LS17_M {
+            for &steps in &STEPS {
+                for &step_s in &STEP_S {
+                    for &settle_s in &SETTLE_S {
+                        for fluid in MARSH_FLUIDS {
+                            let s = MarshSetting {
+                                ls17_m,
+                                steps,
+                                step_s,
+                                settle_s,
+                            };
+                            jobs.push((fluid, s));
+                        }
+                    }
+                }
+            }
+        }
+        let cycles = 5;
+        let rows = parallel(&jobs, |&(fluid, s)| run_marsh(fluid, s, seeds, cycles));
+        let mut csv = String::from(
+            "ls17_m,fill_volume_ml,steps,step_s,settle_s,fluid,period_s,first_record_s,measured,missing,\
+             viscosity_err_median_pct,viscosity_err_p95_pct,n_err_median,n_err_p95,\
+             k_err_median_pct,k_err_p95_pct,density_err_median_pct,density_err_p95_pct\n",
+        );
+        for r in &rows {
+            let s = r.setting;
+            let _ = write!(
+                csv,
+                "{},{:.0},{},{},{},{},{:.1},{:.1},{},{}",
+                s.ls17_m,
+                (s.ls17_m - 0.03) * 5e-3 * 1e6,
+                s.steps,
+                s.step_s,
+                s.settle_s,
+                r.fluid,
+                r.period_s,
+                r.first_s,
+                r.measured,
+                r.missing
+            );
+            for (m, p) in r.errors {
+                let _ = write!(csv, ",{m:.4},{p:.4}");
+            }
+            csv.push('\n');
+        }
+        std::fs::write(docs.join("sweep-marsh.csv"), csv).expect("write docs/sweep-marsh.csv");
+
+        // The recommendation for each LS17 height (a rig's, not a config's),
+        // the slowest fluid's period deciding.
+        let chunks: Vec<&[MarshRow]> = rows.chunks(MARSH_FLUIDS.len()).collect();
+        println!(
+            "marsh: {} settings x {} fluids x {seeds} seeds x {cycles} cycles",
+            chunks.len(),
+            MARSH_FLUIDS.len()
+        );
+        let mut highlight = Vec::new();
+        for &ls17 in &LS17_M {
+            let cands: Vec<(f64, f64, usize)> = chunks
+                .iter()
+                .enumerate()
+                .filter(|(_, c)| {
+                    c[0].setting.ls17_m == ls17 && c[0].setting.steps >= MIN_STEPS_RECOMMENDED
+                })
+                .map(|(i, c)| {
+                    (
+                        c.iter().map(|r| r.period_s).fold(0.0, f64::max),
+                        marsh_worst(c),
+                        i,
+                    )
+                })
+                .collect();
+            match recommend(&cands) {
+                Some((p, w, i)) => {
+                    highlight.extend(i * MARSH_FLUIDS.len()..(i + 1) * MARSH_FLUIDS.len());
+                    println!(
+                        "marsh, LS17 at {ls17} m: recommended {:?}, period {p:.1} s (the slowest fluid), worst p95/target {w:.2}",
+                        chunks[i][0].setting
+                    );
+                    for r in chunks[i] {
+                        println!(
+                            "  {:>15}: period {:.1} s, first {:.1} s; p95 viscosity {:.3} %, n {:.4}, K {:.2} %, density {:.3} %",
+                            r.fluid, r.period_s, r.first_s, r.errors[0].1, r.errors[1].1, r.errors[2].1, r.errors[3].1
+                        );
+                    }
+                }
+                None => println!(
+                    "marsh, LS17 at {ls17} m: no setting within {HEADROOM} of every target"
+                ),
+            }
+        }
+        let svg = chart(
+            "Marsh funnel: 95th-percentile error against cycle period",
+            &[
+                "viscosity at 511 1/s (%)",
+                "n (absolute)",
+                "K (%)",
+                "density (%)",
+            ],
+            &MARSH_FLUIDS,
+            &rows
+                .iter()
+                .map(|r| {
+                    (
+                        r.fluid,
+                        r.period_s,
+                        r.missing == 0,
+                        r.errors.map(|e| e.1).to_vec(),
+                    )
+                })
+                .collect::<Vec<_>>(),
+            &[
+                MARSH_VISCOSITY_P95_PCT,
+                MARSH_N_P95,
+                MARSH_K_P95_PCT,
+                MARSH_DENSITY_P95_PCT,
+            ],
+            &highlight,
+        );
+        std::fs::write(docs.join("sweep-marsh.svg"), svg).expect("write docs/sweep-marsh.svg");
+        let d = StationConfig::default();
+        let default = MarshSetting {
+            ls17_m: 0.12,
+            steps: d.fill_steps_pa.len(),
+            step_s: d.step_steady_s,
+            settle_s: d.rest_min_s,
+        };
+        for r in rows.iter().filter(|r| r.setting == default) {
+            // With the defaults' own spacing the sweep's geometric steps agree
+            // only if the defaults are geometric; the count, lengths and
+            // settling are what this row checks.
+            println!(
+                "  default {:>7}: period {:.1} s; p95 viscosity {:.3} %, n {:.4}, K {:.2} %, density {:.3} %, missing {}",
+                r.fluid, r.period_s, r.errors[0].1, r.errors[1].1, r.errors[2].1, r.errors[3].1, r.missing
+            );
+        }
+    }
+
+    if only.is_empty() || only == "helical" {
+        let mut jobs = Vec::new();
+        for &n in &OPENINGS {
+            for &shape in &SHAPES {
+                for &point_s in &POINT_S {
+                    for fluid in HELICAL_FLUIDS {
+                        jobs.push((
+                            fluid,
+                            HelicalSetting {
+                                openings: n,
+                                shape,
+                                point_s,
+                            },
+                        ));
+                    }
+                }
+            }
+        }
+        let intervals = 5;
+        let rows = parallel(&jobs, |&(fluid, s)| run_helical(fluid, s, seeds, intervals));
+        let mut csv = String::from(
+            "openings,shape,openings_pct,point_s,fluid,period_s,measured,missing,\
+             n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct\n",
+        );
+        for r in &rows {
+            let s = r.setting;
+            let o: Vec<String> = openings(&s).iter().map(|p| format!("{p:.1}")).collect();
+            let _ = write!(
+                csv,
+                "{},{},{},{},{},{:.1},{},{}",
+                s.openings,
+                s.shape,
+                o.join(" "),
+                s.point_s,
+                r.fluid,
+                r.period_s,
+                r.measured,
+                r.missing
+            );
+            for (m, p) in r.errors {
+                let _ = write!(csv, ",{m:.4},{p:.4}");
+            }
+            csv.push('\n');
+        }
+        std::fs::write(docs.join("sweep-helical.csv"), csv).expect("write docs/sweep-helical.csv");
+        let chunks: Vec<&[HelicalRow]> = rows.chunks(HELICAL_FLUIDS.len()).collect();
+        println!(
+            "helical: {} settings x {} fluids x {seeds} seeds x {intervals} intervals",
+            chunks.len(),
+            HELICAL_FLUIDS.len()
+        );
+        let cands: Vec<(f64, f64, usize)> = chunks
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| c[0].setting.openings >= MIN_OPENINGS_RECOMMENDED)
+            .map(|(i, c)| {
+                (
+                    c.iter().map(|r| r.period_s).fold(0.0, f64::max),
+                    helical_worst(c),
+                    i,
+                )
+            })
+            .collect();
+        let mut highlight = Vec::new();
+        match recommend(&cands) {
+            Some((p, w, i)) => {
+                highlight.extend(i * HELICAL_FLUIDS.len()..(i + 1) * HELICAL_FLUIDS.len());
+                let s = chunks[i][0].setting;
+                println!(
+                    "helical: recommended {s:?} (openings {:?}), interval {p:.1} s, worst p95/target {w:.2}",
+                    openings(&s)
+                );
+                for r in chunks[i] {
+                    println!(
+                        "  {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
+                        r.fluid, r.period_s, r.errors[0].1, r.errors[1].1
+                    );
+                }
+            }
+            None => println!("helical: no setting within {HEADROOM} of every target"),
+        }
+        let svg = chart(
+            "Helical channel: 95th-percentile error against interval",
+            &["n (absolute)", "M (%)"],
+            &HELICAL_FLUIDS,
+            &rows
+                .iter()
+                .map(|r| {
+                    (
+                        r.fluid,
+                        r.period_s,
+                        r.missing == 0,
+                        r.errors.map(|e| e.1).to_vec(),
+                    )
+                })
+                .collect::<Vec<_>>(),
+            &[HELICAL_N_P95, HELICAL_M_P95_PCT],
+            &highlight,
+        );
+        std::fs::write(docs.join("sweep-helical.svg"), svg).expect("write docs/sweep-helical.svg");
+        let d = HelicalConfig::default();
+        for c in &chunks {
+            let s = c[0].setting;
+            if openings(&s) == d.sweep_openings_pct && s.point_s == d.point_s {
+                for r in c.iter() {
+                    println!(
+                        "  default {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
+                        r.fluid, r.period_s, r.errors[0].1, r.errors[1].1
+                    );
+                }
+            }
+        }
+    }
+    println!("sweep took {:.0} s", t0.elapsed().as_secs_f64());
+}
+
+/// One panel per error, x the period (linear), y the error (log), one colour
+/// per fluid; each fluid's curve is its Pareto front (the least error reached
+/// at or below each period). Settings with a missing value are hollow. The
+/// dashed line is the target; black rings mark the recommended setting.
+fn chart(
+    title: &str,
+    panels: &[&str],
+    fluids: &[&str],
+    points: &[(&str, f64, bool, Vec<f64>)],
+    targets: &[f64],
+    highlight: &[usize],
+) -> String {
+    let (pw, ph, m) = (420.0, 300.0, 60.0);
+    let cols = 2usize;
+    let rows = panels.len().div_ceil(cols);
+    let (w, h) = (cols as f64 * pw, rows as f64 * ph + 76.0);
+    let colours = ["#1b9e77", "#d95f02", "#7570b3", "#e7298a"];
+    let pmax = points
+        .iter()
+        .map(|p| p.1)
+        .filter(|p| p.is_finite())
+        .fold(0.0, f64::max)
+        * 1.05;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    let _ = writeln!(
+        s,
+        r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{title}</text>"#,
+        w / 2.0
+    );
+    for (k, fluid) in fluids.iter().enumerate() {
+        let lx = 20.0 + 150.0 * k as f64;
+        let _ = writeln!(
+            s,
+            r#"<circle cx="{lx}" cy="42" r="5" fill="{}"/><text x="{}" y="46">{fluid}</text>"#,
+            colours[k],
+            lx + 9.0
+        );
+    }
+    let lx = 20.0 + 150.0 * fluids.len() as f64;
+    let _ = writeln!(
+        s,
+        r#"<circle cx="{lx}" cy="42" r="6" fill="none" stroke="black" stroke-width="1.5"/><text x="{}" y="46">recommended</text>"#,
+        lx + 9.0
+    );
+    let _ = writeln!(
+        s,
+        r##"<text x="20" y="64" fill="#555">hollow: some measurement of the setting gave no value · line: the least error reached by that period · dashed: the target</text>"##
+    );
+    for (pi, panel) in panels.iter().enumerate() {
+        let ox = (pi % cols) as f64 * pw;
+        let oy = 76.0 + (pi / cols) as f64 * ph;
+        let vals: Vec<f64> = points
+            .iter()
+            .map(|p| p.3[pi])
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let lo = vals
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .min(targets[pi]);
+        let hi = vals.iter().copied().fold(0.0, f64::max).max(targets[pi]);
+        let (e0, e1) = (
+            lo.log10().floor(),
+            hi.log10().ceil().max(lo.log10().floor() + 1.0),
+        );
+        let x = |p: f64| ox + m + p / pmax * (pw - 1.5 * m);
+        let y = |e: f64| {
+            oy + ph - m - (e.max(1e-12).log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m)
+        };
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" font-size="12" text-anchor="middle">{panel}</text>"#,
+            ox + pw / 2.0,
+            oy + 16.0
+        );
+        for k in (e0 as i32)..=(e1 as i32) {
+            let py = y(10f64.powi(k));
+            let _ = writeln!(
+                s,
+                r##"<line x1="{}" y1="{py}" x2="{}" y2="{py}" stroke="#ddd"/><text x="{}" y="{}" text-anchor="end">1e{k}</text>"##,
+                ox + m,
+                ox + pw - 0.5 * m,
+                ox + m - 4.0,
+                py + 4.0
+            );
+        }
+        let step = if pmax > 600.0 {
+            200.0
+        } else if pmax > 300.0 {
+            100.0
+        } else {
+            50.0
+        };
+        let mut t = 0.0;
+        while t <= pmax {
+            let px = x(t);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{px}" y1="{}" x2="{px}" y2="{}" stroke="#eee"/><text x="{px}" y="{}" text-anchor="middle">{t}</text>"##,
+                oy + 0.6 * m,
+                oy + ph - m,
+                oy + ph - m + 14.0
+            );
+            t += step;
+        }
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">period (s)</text>"#,
+            ox + pw / 2.0,
+            oy + ph - m + 30.0
+        );
+        let ty = y(targets[pi]);
+        let _ = writeln!(
+            s,
+            r##"<line x1="{}" y1="{ty}" x2="{}" y2="{ty}" stroke="#999" stroke-dasharray="4 3"/>"##,
+            ox + m,
+            ox + pw - 0.5 * m
+        );
+        for (k, fluid) in fluids.iter().enumerate() {
+            let mut mine: Vec<(f64, f64, bool)> = points
+                .iter()
+                .filter(|p| p.0 == *fluid && p.1.is_finite())
+                .map(|p| (p.1, p.3[pi], p.2))
+                .collect();
+            mine.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for &(p, e, complete) in &mine {
+                let fill = if complete { colours[k] } else { "none" };
+                let _ = writeln!(
+                    s,
+                    r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{fill}" stroke="{}" fill-opacity="0.5"/>"#,
+                    x(p),
+                    y(e),
+                    colours[k]
+                );
+            }
+            for &i in highlight.iter().filter(|&&i| points[i].0 == *fluid) {
+                let _ = writeln!(
+                    s,
+                    r#"<circle cx="{:.1}" cy="{:.1}" r="6" fill="none" stroke="black" stroke-width="1.5"/>"#,
+                    x(points[i].1),
+                    y(points[i].3[pi])
+                );
+            }
+            // Pareto front over complete settings.
+            let mut best = f64::INFINITY;
+            let mut path = String::new();
+            for &(p, e, complete) in &mine {
+                if complete && e.is_finite() && e < best {
+                    best = e;
+                    let _ = write!(
+                        path,
+                        "{}{:.1},{:.1} ",
+                        if path.is_empty() { "M" } else { "L" },
+                        x(p),
+                        y(e)
+                    );
+                }
+            }
+            if !path.is_empty() {
+                let _ = writeln!(
+                    s,
+                    r#"<path d="{path}" fill="none" stroke="{}" stroke-width="1.8"/>"#,
+                    colours[k]
+                );
+            }
+        }
+    }
+    s.push_str("</svg>\n");
+    s
+}
