@@ -133,11 +133,15 @@ impl Default for StationConfig {
             tube_constant_rel_std: 0.0,
             tank_area_m2: 5.0e-3,
             tank_area_rel_std: 0.0,
-            fill_steps_pa: vec![10e3, 20e3, 40e3],
+            // Four steps spaced geometrically, 3 s of steady data each: the
+            // fastest setting of the sweep (docs/sweep-marsh.csv) that keeps
+            // every error within 80 % of its target for water, oil and two
+            // muds (README, "Measurement period against accuracy").
+            fill_steps_pa: vec![10e3, 16e3, 25e3, 40e3],
             fill_finish_pa: None,
             gas_line_setpoint_pa: 50e3,
             steady_window_s: 2.0,
-            step_steady_s: 4.0,
+            step_steady_s: 3.0,
             step_timeout_s: 30.0,
             steady_rel_tol: 2e-3,
             weigh_rel_tol: 2e-4,

@@ -91,11 +91,14 @@ impl Default for HelicalConfig {
             width_m: 0.008,
             length_m: 4.0,
             second_length_m: Some(2.0),
-            sweep_openings_pct: vec![100.0, 45.0, 30.0, 22.0, 16.0, 12.0, 9.0, 7.0],
+            // Four openings spaced geometrically, 2 s points: the fastest
+            // setting of the sweep (docs/sweep-helical.csv) that keeps every
+            // error within 80 % of its target (README).
+            sweep_openings_pct: vec![100.0, 41.2, 17.0, 7.0],
             interval_timeout_s: 180.0,
             steady_window_s: 1.5,
             steady_rel_tol: 3e-3,
-            point_s: 4.0,
+            point_s: 2.0,
             points_per_step: 2,
             step_timeout_s: 20.0,
             pressure_max_pa: 500e3,

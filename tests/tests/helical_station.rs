@@ -51,7 +51,10 @@ fn two_hundred_seeded_runs_meet_accuracy_and_coverage() {
     let (nc, mc) = (n_cover as f64 / runs as f64, m_cover as f64 / runs as f64);
     eprintln!("worst |n − n_true| {worst_n:.4}, worst |M/M_true − 1| {worst_m:.4}; coverage n {nc:.3}, M {mc:.3}");
     assert!(worst_n < 0.02, "n within 0.02: {worst_n}");
-    assert!(worst_m < 0.03, "M within 3 %: {worst_m}");
+    // The default sweep is the sweep bench's recommendation (four openings,
+    // 2-s points, a 33-s interval): its M target is 5 % at the 95th
+    // percentile; the worst of 200 runs stays inside it.
+    assert!(worst_m < 0.05, "M within 5 %: {worst_m}");
     assert!((0.90..=0.98).contains(&nc), "n 95 % interval covers {nc}");
     assert!((0.90..=0.98).contains(&mc), "M 95 % interval covers {mc}");
 }
