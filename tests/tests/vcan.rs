@@ -261,6 +261,24 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     assert!(records.len() > 1000);
     assert!(decoded as f64 > 0.99 * records.len() as f64);
     assert!(commands > 10);
+    let latencies = ls17_trip_to_ev6_close_s(&records, 0);
+    let worst = latencies.iter().copied().fold(0.0, f64::max);
+    println!(
+        "vcan: LS17 trip frame to EV6 close command over {ifname}: {} in {} trips, worst {:.3} ms (kernel timestamps of candump -l)",
+        latencies.iter().map(|l| format!("{:.3} ms", l * 1e3)).collect::<Vec<_>>().join(", "),
+        latencies.len(),
+        worst * 1e3
+    );
+    assert!(
+        !latencies.is_empty(),
+        "the recorded cycle has an LS17 trip answered by EV6"
+    );
+    // The fill must end within one LS17 period (100 ms) of the trip.
+    assert!(
+        worst < 0.1,
+        "EV6 closed {:.1} ms after LS17 tripped",
+        worst * 1e3
+    );
     std::fs::copy(&log_path, dir.join("cycle.log")).unwrap();
     std::fs::write(dir.join("cycle.record.json"), cycle.to_string()).unwrap();
 
@@ -330,6 +348,40 @@ fn full_cycle_and_interval_over_vcan_recorded_and_replayed() {
     .unwrap();
     replay_gives_the_same_measurement(&dir, &ifname, &cycle, lead_s);
     cantools_check(&dir);
+}
+
+/// For each trip of `slot`'s level sensor 17 (its first wet frame after a dry
+/// one), the time to the first close command to valve EV6 after it.
+fn ls17_trip_to_ev6_close_s(records: &[protocol::candump::LogRecord], slot: u8) -> Vec<f64> {
+    use protocol::{Command, Component, Message, Reading, ValveCommand};
+    let mut out = Vec::new();
+    let mut wet = true;
+    let mut trip: Option<f64> = None;
+    for r in records {
+        let t = r.timestamp.as_secs_f64();
+        match Message::decode(&r.frame) {
+            Ok(Message::Measurement {
+                node,
+                reading: Reading::LevelSwitch { wet: now_wet, .. },
+                ..
+            }) if node.slot.get() == slot && node.component == Component::LevelSensorHigh17 => {
+                if now_wet && !wet && trip.is_none() {
+                    trip = Some(t);
+                }
+                wet = now_wet;
+            }
+            Ok(Message::Command {
+                node,
+                command: Command::Valve(ValveCommand::Close),
+            }) if node.slot.get() == slot && node.component == Component::ValveEv6 => {
+                if let Some(t0) = trip.take() {
+                    out.push(t - t0);
+                }
+            }
+            _ => {}
+        }
+    }
+    out
 }
 
 fn replay_gives_the_same_measurement(dir: &Path, ifname: &str, original: &Value, lead_s: f64) {
@@ -443,6 +495,131 @@ fn cantools_check(dir: &Path) {
         .status()
         .unwrap();
     assert!(st.success(), "cantools disagrees with our decoder");
+}
+
+/// `rheod run` with four stations (the shipped two, and each again in slots
+/// 2 and 3) against four device-sim processes: the time from exec to its
+/// ready line, and its peak RSS (VmHWM) once every station has measured.
+#[test]
+fn four_stations_start_up_time_and_peak_rss() {
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) = vcan_or_skip("four_stations_start_up_time_and_peak_rss") else {
+        return;
+    };
+    let dir = artefacts();
+    let two = write_config(&dir, "rheod-four.toml", false, &ifname);
+    let text = std::fs::read_to_string(&two).unwrap();
+    let marsh = text
+        .split("[[marsh]]")
+        .nth(1)
+        .and_then(|b| b.split("[[helical]]").next())
+        .expect("the shipped config has a [[marsh]] block before [[helical]]")
+        .to_string();
+    let helical = text
+        .split("[[helical]]")
+        .nth(1)
+        .expect("a [[helical]] block")
+        .to_string();
+    let again = |block: &str, kind: &str, old: (&str, &str), new: (&str, &str)| {
+        assert!(
+            block.contains(old.0) && block.contains(old.1),
+            "{kind} block: {old:?}"
+        );
+        format!(
+            "\n[[{kind}]]{}",
+            block.replace(old.0, new.0).replace(old.1, new.1)
+        )
+    };
+    let four =
+        text + &again(
+            &marsh,
+            "marsh",
+            ("\"marsh-1\"", "slot = 0"),
+            ("\"marsh-2\"", "slot = 2"),
+        ) + &again(
+            &helical,
+            "helical",
+            ("\"helical-1\"", "slot = 1"),
+            ("\"helical-2\"", "slot = 3"),
+        );
+    std::fs::write(&two, four).unwrap();
+    let mut dump = candump(&dir, &ifname);
+    let mut rigs: Vec<Proc> = [
+        ("quick-oil", 0),
+        ("quick-helical", 1),
+        ("quick-oil", 2),
+        ("quick-helical", 3),
+    ]
+    .iter()
+    .map(|&(scene, slot)| device_sim(scene, slot, &ifname))
+    .collect();
+    let t0 = Instant::now();
+    let mut daemon = rheod(&two);
+    let start_up_s = t0.elapsed().as_secs_f64();
+    let mut measured = std::collections::BTreeSet::new();
+    let end = Instant::now() + Duration::from_secs(300);
+    while measured.len() < 4 {
+        assert!(Instant::now() < end, "only {measured:?} measured in 300 s");
+        let v = daemon.wait_for(
+            "a record of a station not yet measured",
+            Duration::from_secs(240),
+            |v| {
+                (v["record"] == "cycle" || v["record"] == "interval")
+                    && v["station"].as_str().is_some_and(|s| !measured.contains(s))
+            },
+        );
+        measured.insert(v["station"].as_str().unwrap_or("?").to_string());
+    }
+    let status = std::fs::read_to_string(format!("/proc/{}/status", daemon.child.id())).unwrap();
+    let kib = |key: &str| -> u64 {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(key))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("{key} in /proc/PID/status"))
+    };
+    let (hwm, rss) = (kib("VmHWM:"), kib("VmRSS:"));
+    println!(
+        "vcan: rheod run, 4 stations ({}): ready {:.0} ms after exec; after every station measured, peak RSS {:.1} MiB, RSS {:.1} MiB",
+        measured.iter().cloned().collect::<Vec<_>>().join(", "),
+        start_up_s * 1e3,
+        hwm as f64 / 1024.0,
+        rss as f64 / 1024.0
+    );
+    // A few more cycles of both Marsh stations for the reaction times.
+    std::thread::sleep(Duration::from_secs(45));
+    assert!(daemon.stop("-TERM").success());
+    assert!(
+        daemon.json().iter().all(|v| v["event"] != "fault"),
+        "no fault with four stations"
+    );
+    dump.stop("-INT");
+    let text = std::fs::read_to_string(candump_file(&dir)).unwrap();
+    let records = protocol::candump::parse_log(&text).expect("candump -l log");
+    let mut latencies: Vec<f64> = [0u8, 2]
+        .iter()
+        .flat_map(|&slot| ls17_trip_to_ev6_close_s(&records, slot))
+        .collect();
+    latencies.sort_by(f64::total_cmp);
+    assert!(
+        latencies.len() >= 2,
+        "both Marsh stations ended a fill: {latencies:?}"
+    );
+    println!(
+        "vcan: LS17 trip frame to EV6 close command, 4 stations on {ifname} ({} frames): {} trips, median {:.3} ms, worst {:.3} ms",
+        records.len(),
+        latencies.len(),
+        latencies[latencies.len() / 2] * 1e3,
+        latencies[latencies.len() - 1] * 1e3
+    );
+    assert!(
+        latencies[latencies.len() - 1] < 0.1,
+        "EV6 within one LS17 period: {latencies:?}"
+    );
+    for r in &mut rigs {
+        assert!(r.stop("-TERM").success());
+    }
 }
 
 /// `ip link set vcan0 down` mid-fill: rheod says the bus is gone and trips
