@@ -17,13 +17,15 @@
 //!
 //! `cargo bench -p rheod --bench core`
 
+mod common;
+
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use device_sim::Scene;
 use protocol::{CanFrame, Command, Component, Message, ValveCommand};
 use rheod::demo::station_config_for;
 use rheod::duct;
 use rheod::harness::LOG_EPOCH;
-use rheod::helical_fit::{fit, Channel, FitOptions, Point};
+use rheod::helical_fit::{fit, FitOptions};
 use rheod::{OperatorCommand, Output, Station};
 use std::hint::black_box;
 use std::time::Duration;
@@ -214,25 +216,7 @@ fn benches(c: &mut Criterion) {
     // One helical interval's fit: 16 points on a 2 × 8 mm channel.
     let alpha = 0.25;
     let table = duct::table(alpha).expect("table");
-    let ch = Channel {
-        height_m: 0.002,
-        width_m: 0.008,
-        length_m: 4.0,
-        second_length_m: None,
-    };
-    let pts: Vec<Point> = (0..16)
-        .map(|i| {
-            let q = 1e-6 * 1.08f64.powi(i);
-            let g = (0.5 / 0.002)
-                * (q / (0.002f64.powi(3) * table.flux(0.5).expect("in range"))).powf(0.5);
-            let wobble = 1.0 + 0.003 * ((i * 7919) % 13) as f64 / 13.0;
-            Point {
-                flow_m3_s: q,
-                dp_pa: g * 4.0 * wobble,
-                dp2_pa: None,
-            }
-        })
-        .collect();
+    let (ch, pts) = common::sixteen_point_interval(&table);
     let opts = FitOptions::default();
     let mut g = c.benchmark_group("helical");
     g.bench_function("interval_fit", |b| {

@@ -4,8 +4,10 @@
 //!
 //! `cargo bench -p rheod --bench duct`
 
+mod common;
+
 use rheod::duct::{self, FluxTable, SolverOptions};
-use rheod::helical_fit::{fit, Channel, FitOptions, Point};
+use rheod::helical_fit::{fit, FitOptions};
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
@@ -118,25 +120,7 @@ fn main() {
     // A whole interval fit: 16 points, table in hand.
     let alpha = 0.25;
     let table = duct::table(alpha).expect("table");
-    let ch = Channel {
-        height_m: 0.002,
-        width_m: 0.008,
-        length_m: 4.0,
-        second_length_m: None,
-    };
-    let pts: Vec<Point> = (0..16)
-        .map(|i| {
-            let q = 1e-6 * 1.08f64.powi(i);
-            let g = (0.5 / 0.002)
-                * (q / (0.002f64.powi(3) * table.flux(0.5).expect("in range"))).powf(0.5);
-            let wobble = 1.0 + 0.003 * ((i * 7919) % 13) as f64 / 13.0;
-            Point {
-                flow_m3_s: q,
-                dp_pa: g * 4.0 * wobble,
-                dp2_pa: None,
-            }
-        })
-        .collect();
+    let (ch, pts) = common::sixteen_point_interval(&table);
     let opts = FitOptions::default();
     let (f, fit_s) = time(2000, || fit(&ch, &pts, &table, &opts).expect("fit"));
     // The report's way: a PDE solve per residual evaluation. LM evaluates F

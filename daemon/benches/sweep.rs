@@ -40,6 +40,13 @@ const MARSH_K_P95_PCT: f64 = 5.0;
 const MARSH_DENSITY_P95_PCT: f64 = 0.2;
 const HELICAL_N_P95: f64 = 0.02;
 const HELICAL_M_P95_PCT: f64 = 5.0;
+const MARSH_TARGETS: [f64; 4] = [
+    MARSH_VISCOSITY_P95_PCT,
+    MARSH_N_P95,
+    MARSH_K_P95_PCT,
+    MARSH_DENSITY_P95_PCT,
+];
+const HELICAL_TARGETS: [f64; 2] = [HELICAL_N_P95, HELICAL_M_P95_PCT];
 
 /// A recommended setting keeps every p95 within this fraction of its target:
 /// the 95th percentile of 100 cycles is itself uncertain by about ±20 %.
@@ -143,24 +150,112 @@ fn marsh_scene(fluid: &str, s: &MarshSetting, seed: u64) -> Scene {
     scene
 }
 
-/// One row of the Marsh CSV.
+/// What one setting gave for one fluid, with `K` error kinds.
+struct Outcome<const K: usize> {
+    /// Median time between records.
+    period_s: f64,
+    /// Median time from the start to the first record.
+    first_s: f64,
+    measured: usize,
+    /// Measurements not made, or made without one of the `K` values.
+    missing: usize,
+    /// (median, p95) of each |error|.
+    errors: [(f64, f64); K],
+}
+
+impl<const K: usize> Outcome<K> {
+    /// The largest p95/target ratio (infinite if a measurement gave no value).
+    fn worst(&self, targets: &[f64; K]) -> f64 {
+        if self.missing > 0 {
+            return f64::INFINITY;
+        }
+        self.errors
+            .iter()
+            .zip(targets)
+            .map(|(e, t)| {
+                if e.1.is_finite() {
+                    e.1 / t
+                } else {
+                    f64::INFINITY
+                }
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// The error columns of a CSV row.
+    fn csv_errors(&self, csv: &mut String) {
+        for (m, p) in self.errors {
+            let _ = write!(csv, ",{m:.4},{p:.4}");
+        }
+        csv.push('\n');
+    }
+}
+
+/// Collects one setting's measurements across seeds.
+struct Tally<const K: usize> {
+    errs: [Vec<f64>; K],
+    gaps: Vec<f64>,
+    firsts: Vec<f64>,
+    measured: usize,
+    missing: usize,
+}
+
+impl<const K: usize> Tally<K> {
+    fn new() -> Self {
+        Tally {
+            errs: std::array::from_fn(|_| Vec::new()),
+            gaps: Vec::new(),
+            firsts: Vec::new(),
+            measured: 0,
+            missing: 0,
+        }
+    }
+
+    /// One seed's records: their finish times and errors; `wanted` of them
+    /// were asked for.
+    fn seed(
+        &mut self,
+        wanted: usize,
+        records: impl ExactSizeIterator<Item = (f64, [Option<f64>; K])>,
+    ) {
+        self.missing += wanted - records.len().min(wanted);
+        let mut previous = None;
+        for (finished_s, values) in records {
+            self.measured += 1;
+            match previous {
+                None => self.firsts.push(finished_s),
+                Some(p) => self.gaps.push(finished_s - p),
+            }
+            previous = Some(finished_s);
+            if values.iter().any(Option::is_none) {
+                self.missing += 1;
+            }
+            for (e, v) in self.errs.iter_mut().zip(values) {
+                e.extend(v);
+            }
+        }
+    }
+
+    fn finish(self) -> Outcome<K> {
+        Outcome {
+            period_s: median(self.gaps),
+            first_s: median(self.firsts),
+            measured: self.measured,
+            missing: self.missing,
+            errors: self.errs.map(median_p95),
+        }
+    }
+}
+
+/// One row of the Marsh CSV: viscosity %, n, K %, density %.
 struct MarshRow {
     setting: MarshSetting,
     fluid: &'static str,
-    period_s: f64,
-    first_s: f64,
-    measured: usize,
-    missing: usize,
-    /// (median, p95) of |error|: viscosity %, n, K %, density %.
-    errors: [(f64, f64); 4],
+    out: Outcome<4>,
 }
 
 fn run_marsh(fluid: &'static str, s: MarshSetting, seeds: u64, cycles: usize) -> MarshRow {
-    let mut errs: [Vec<f64>; 4] = Default::default();
-    let mut gaps = Vec::new();
-    let mut firsts = Vec::new();
-    let mut missing = 0;
-    let mut measured = 0;
+    let mut tally = Tally::new();
     for seed in 0..seeds {
         let scene = marsh_scene(fluid, &s, 1000 + seed);
         let cfg = marsh_config(&scene, &s);
@@ -171,46 +266,33 @@ fn run_marsh(fluid: &'static str, s: MarshSetting, seeds: u64, cycles: usize) ->
             h.step();
         }
         let records = h.records();
-        missing += cycles - records.len().min(cycles);
         let t = truth(
             &scene.fluid,
             records
                 .first()
                 .map_or(511.0, |r| r.reference_shear_rate_1_s),
         );
-        for (i, r) in records.iter().enumerate() {
-            measured += 1;
-            if i == 0 {
-                firsts.push(r.finished_s);
-            } else {
-                gaps.push(r.finished_s - records[i - 1].finished_s);
-            }
-            let values = [
-                r.viscosity_pa_s
-                    .map(|v| 100.0 * (v / t.viscosity_pa_s - 1.0)),
-                r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
-                r.consistency_k_pa_sn
-                    .map(|k| 100.0 * (k / t.consistency_k_pa_sn - 1.0)),
-                r.density_kg_m3.map(|d| 100.0 * (d / t.density_kg_m3 - 1.0)),
-            ];
-            if values.iter().any(Option::is_none) {
-                missing += 1;
-            }
-            for (e, v) in errs.iter_mut().zip(values) {
-                if let Some(v) = v {
-                    e.push(v);
-                }
-            }
-        }
+        tally.seed(
+            cycles,
+            records.iter().map(|r| {
+                (
+                    r.finished_s,
+                    [
+                        r.viscosity_pa_s
+                            .map(|v| 100.0 * (v / t.viscosity_pa_s - 1.0)),
+                        r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+                        r.consistency_k_pa_sn
+                            .map(|k| 100.0 * (k / t.consistency_k_pa_sn - 1.0)),
+                        r.density_kg_m3.map(|d| 100.0 * (d / t.density_kg_m3 - 1.0)),
+                    ],
+                )
+            }),
+        );
     }
     MarshRow {
         setting: s,
         fluid,
-        period_s: median(gaps),
-        first_s: median(firsts),
-        measured,
-        missing,
-        errors: errs.map(median_p95),
+        out: tally.finish(),
     }
 }
 
@@ -254,21 +336,15 @@ fn helical_config(scene: &Scene, s: &HelicalSetting) -> HelicalConfig {
     cfg
 }
 
+/// One row of the helical CSV: n, M %.
 struct HelicalRow {
     setting: HelicalSetting,
     fluid: &'static str,
-    period_s: f64,
-    measured: usize,
-    missing: usize,
-    /// (median, p95) of |error|: n, M %.
-    errors: [(f64, f64); 2],
+    out: Outcome<2>,
 }
 
 fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: usize) -> HelicalRow {
-    let mut errs: [Vec<f64>; 2] = Default::default();
-    let mut gaps = Vec::new();
-    let mut missing = 0;
-    let mut measured = 0;
+    let mut tally = Tally::new();
     for seed in 0..seeds {
         let scene = helical_scene(fluid, 2000 + seed);
         let cfg = helical_config(&scene, &s);
@@ -281,36 +357,25 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         while h.intervals().len() < intervals && h.now() < limit {
             h.step();
         }
-        let records = h.intervals();
-        missing += intervals - records.len().min(intervals);
         let t = helical_truth(&scene.fluid, 511.0);
-        for (i, r) in records.iter().enumerate() {
-            measured += 1;
-            if i > 0 {
-                gaps.push(r.finished_s - records[i - 1].finished_s);
-            }
-            let values = [
-                r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
-                r.consistency_m_pa_sn
-                    .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
-            ];
-            if values.iter().any(Option::is_none) {
-                missing += 1;
-            }
-            for (e, v) in errs.iter_mut().zip(values) {
-                if let Some(v) = v {
-                    e.push(v);
-                }
-            }
-        }
+        tally.seed(
+            intervals,
+            h.intervals().iter().map(|r| {
+                (
+                    r.finished_s,
+                    [
+                        r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+                        r.consistency_m_pa_sn
+                            .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
+                    ],
+                )
+            }),
+        );
     }
     HelicalRow {
         setting: s,
         fluid,
-        period_s: median(gaps),
-        measured,
-        missing,
-        errors: errs.map(median_p95),
+        out: tally.finish(),
     }
 }
 
@@ -336,51 +401,12 @@ fn parallel<J: Sync, R: Send>(jobs: &[J], f: impl Fn(&J) -> R + Sync) -> Vec<R> 
         .collect()
 }
 
-/// The largest p95/target ratio over the fluids (infinite if a measurement
-/// gave no value).
-fn marsh_worst(rows: &[MarshRow]) -> f64 {
-    let targets = [
-        MARSH_VISCOSITY_P95_PCT,
-        MARSH_N_P95,
-        MARSH_K_P95_PCT,
-        MARSH_DENSITY_P95_PCT,
-    ];
-    rows.iter()
-        .map(|r| {
-            if r.missing > 0 {
-                f64::INFINITY
-            } else {
-                worst(&r.errors, &targets)
-            }
-        })
-        .fold(0.0, f64::max)
-}
-
-fn helical_worst(rows: &[HelicalRow]) -> f64 {
-    let targets = [HELICAL_N_P95, HELICAL_M_P95_PCT];
-    rows.iter()
-        .map(|r| {
-            if r.missing > 0 {
-                f64::INFINITY
-            } else {
-                worst(&r.errors, &targets)
-            }
-        })
-        .fold(0.0, f64::max)
-}
-
-fn worst(errors: &[(f64, f64)], targets: &[f64]) -> f64 {
-    errors
-        .iter()
-        .zip(targets)
-        .map(|(e, t)| {
-            if e.1.is_finite() {
-                e.1 / t
-            } else {
-                f64::INFINITY
-            }
-        })
-        .fold(0.0, f64::max)
+/// The largest p95/target ratio over a setting's fluids.
+fn worst_of<'a, const K: usize>(
+    outcomes: impl Iterator<Item = &'a Outcome<K>>,
+    targets: &[f64; K],
+) -> f64 {
+    outcomes.map(|o| o.worst(targets)).fold(0.0, f64::max)
 }
 
 /// The recommended setting among `(period, worst ratio, index)`: the fastest
@@ -443,15 +469,12 @@ fn main() {
                 s.step_s,
                 s.settle_s,
                 r.fluid,
-                r.period_s,
-                r.first_s,
-                r.measured,
-                r.missing
+                r.out.period_s,
+                r.out.first_s,
+                r.out.measured,
+                r.out.missing
             );
-            for (m, p) in r.errors {
-                let _ = write!(csv, ",{m:.4},{p:.4}");
-            }
-            csv.push('\n');
+            r.out.csv_errors(&mut csv);
         }
         std::fs::write(docs.join("sweep-marsh.csv"), csv).expect("write docs/sweep-marsh.csv");
 
@@ -473,8 +496,8 @@ fn main() {
                 })
                 .map(|(i, c)| {
                     (
-                        c.iter().map(|r| r.period_s).fold(0.0, f64::max),
-                        marsh_worst(c),
+                        c.iter().map(|r| r.out.period_s).fold(0.0, f64::max),
+                        worst_of(c.iter().map(|r| &r.out), &MARSH_TARGETS),
                         i,
                     )
                 })
@@ -489,7 +512,7 @@ fn main() {
                     for r in chunks[i] {
                         println!(
                             "  {:>15}: period {:.1} s, first {:.1} s; p95 viscosity {:.3} %, n {:.4}, K {:.2} %, density {:.3} %",
-                            r.fluid, r.period_s, r.first_s, r.errors[0].1, r.errors[1].1, r.errors[2].1, r.errors[3].1
+                            r.fluid, r.out.period_s, r.out.first_s, r.out.errors[0].1, r.out.errors[1].1, r.out.errors[2].1, r.out.errors[3].1
                         );
                     }
                 }
@@ -512,18 +535,13 @@ fn main() {
                 .map(|r| {
                     (
                         r.fluid,
-                        r.period_s,
-                        r.missing == 0,
-                        r.errors.map(|e| e.1).to_vec(),
+                        r.out.period_s,
+                        r.out.missing == 0,
+                        r.out.errors.map(|e| e.1).to_vec(),
                     )
                 })
                 .collect::<Vec<_>>(),
-            &[
-                MARSH_VISCOSITY_P95_PCT,
-                MARSH_N_P95,
-                MARSH_K_P95_PCT,
-                MARSH_DENSITY_P95_PCT,
-            ],
+            &MARSH_TARGETS,
             &highlight,
         );
         std::fs::write(docs.join("sweep-marsh.svg"), svg).expect("write docs/sweep-marsh.svg");
@@ -540,7 +558,7 @@ fn main() {
             // settling are what this row checks.
             println!(
                 "  default {:>7}: period {:.1} s; p95 viscosity {:.3} %, n {:.4}, K {:.2} %, density {:.3} %, missing {}",
-                r.fluid, r.period_s, r.errors[0].1, r.errors[1].1, r.errors[2].1, r.errors[3].1, r.missing
+                r.fluid, r.out.period_s, r.out.errors[0].1, r.out.errors[1].1, r.out.errors[2].1, r.out.errors[3].1, r.out.missing
             );
         }
     }
@@ -580,14 +598,11 @@ fn main() {
                 o.join(" "),
                 s.point_s,
                 r.fluid,
-                r.period_s,
-                r.measured,
-                r.missing
+                r.out.period_s,
+                r.out.measured,
+                r.out.missing
             );
-            for (m, p) in r.errors {
-                let _ = write!(csv, ",{m:.4},{p:.4}");
-            }
-            csv.push('\n');
+            r.out.csv_errors(&mut csv);
         }
         std::fs::write(docs.join("sweep-helical.csv"), csv).expect("write docs/sweep-helical.csv");
         let chunks: Vec<&[HelicalRow]> = rows.chunks(HELICAL_FLUIDS.len()).collect();
@@ -602,8 +617,8 @@ fn main() {
             .filter(|(_, c)| c[0].setting.openings >= MIN_OPENINGS_RECOMMENDED)
             .map(|(i, c)| {
                 (
-                    c.iter().map(|r| r.period_s).fold(0.0, f64::max),
-                    helical_worst(c),
+                    c.iter().map(|r| r.out.period_s).fold(0.0, f64::max),
+                    worst_of(c.iter().map(|r| &r.out), &HELICAL_TARGETS),
                     i,
                 )
             })
@@ -620,7 +635,7 @@ fn main() {
                 for r in chunks[i] {
                     println!(
                         "  {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
-                        r.fluid, r.period_s, r.errors[0].1, r.errors[1].1
+                        r.fluid, r.out.period_s, r.out.errors[0].1, r.out.errors[1].1
                     );
                 }
             }
@@ -635,13 +650,13 @@ fn main() {
                 .map(|r| {
                     (
                         r.fluid,
-                        r.period_s,
-                        r.missing == 0,
-                        r.errors.map(|e| e.1).to_vec(),
+                        r.out.period_s,
+                        r.out.missing == 0,
+                        r.out.errors.map(|e| e.1).to_vec(),
                     )
                 })
                 .collect::<Vec<_>>(),
-            &[HELICAL_N_P95, HELICAL_M_P95_PCT],
+            &HELICAL_TARGETS,
             &highlight,
         );
         std::fs::write(docs.join("sweep-helical.svg"), svg).expect("write docs/sweep-helical.svg");
@@ -652,7 +667,7 @@ fn main() {
                 for r in c.iter() {
                     println!(
                         "  default {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
-                        r.fluid, r.period_s, r.errors[0].1, r.errors[1].1
+                        r.fluid, r.out.period_s, r.out.errors[0].1, r.out.errors[1].1
                     );
                 }
             }
