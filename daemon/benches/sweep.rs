@@ -530,17 +530,7 @@ fn main() {
                 "density (%)",
             ],
             &MARSH_FLUIDS,
-            &rows
-                .iter()
-                .map(|r| {
-                    (
-                        r.fluid,
-                        r.out.period_s,
-                        r.out.missing == 0,
-                        r.out.errors.map(|e| e.1).to_vec(),
-                    )
-                })
-                .collect::<Vec<_>>(),
+            &rows.iter().map(|r| (r.fluid, &r.out)).collect::<Vec<_>>(),
             &MARSH_TARGETS,
             &highlight,
         );
@@ -645,17 +635,7 @@ fn main() {
             "Helical channel: 95th-percentile error against interval",
             &["n (absolute)", "M (%)"],
             &HELICAL_FLUIDS,
-            &rows
-                .iter()
-                .map(|r| {
-                    (
-                        r.fluid,
-                        r.out.period_s,
-                        r.out.missing == 0,
-                        r.out.errors.map(|e| e.1).to_vec(),
-                    )
-                })
-                .collect::<Vec<_>>(),
+            &rows.iter().map(|r| (r.fluid, &r.out)).collect::<Vec<_>>(),
             &HELICAL_TARGETS,
             &highlight,
         );
@@ -680,14 +660,19 @@ fn main() {
 /// per fluid; each fluid's curve is its Pareto front (the least error reached
 /// at or below each period). Settings with a missing value are hollow. The
 /// dashed line is the target; black rings mark the recommended setting.
-fn chart(
+fn chart<const K: usize>(
     title: &str,
     panels: &[&str],
     fluids: &[&str],
-    points: &[(&str, f64, bool, Vec<f64>)],
-    targets: &[f64],
+    outcomes: &[(&str, &Outcome<K>)],
+    targets: &[f64; K],
     highlight: &[usize],
 ) -> String {
+    // (fluid, period, every value given, p95 of each error)
+    let points: Vec<(&str, f64, bool, [f64; K])> = outcomes
+        .iter()
+        .map(|(f, o)| (*f, o.period_s, o.missing == 0, o.errors.map(|e| e.1)))
+        .collect();
     let (pw, ph, m) = (420.0, 300.0, 60.0);
     let cols = 2usize;
     let rows = panels.len().div_ceil(cols);
