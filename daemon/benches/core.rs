@@ -11,7 +11,8 @@
 //! - `cycle/finish_record`: the frame that finishes a cycle, i.e. the whole
 //!   cycle computation (flow curve, GUM propagation, density, flags, the
 //!   record);
-//! - `cycle/flow_curve_and_density`: the rheology maths alone;
+//! - `cycle/flow_curve`: the flow curve and its GUM propagation alone, on
+//!   that record's steps;
 //! - `helical/interval_fit`: one helical interval's fit of n and M (16 points,
 //!   duct table).
 //!
@@ -49,15 +50,20 @@ fn started_station() -> Station {
     st
 }
 
-/// Feed one frame the way the shell does: deadlines due first, then the frame,
-/// then drain. Returns the number of outputs.
-fn feed(st: &mut Station, t: Duration, frame: &CanFrame, mut on: impl FnMut(&Output)) -> usize {
+/// Fire every deadline due by `t`, as the shell does before a frame at `t`.
+fn fire_due(st: &mut Station, t: Duration) {
     while let Some(d) = st.poll_timeout() {
         if d > t {
             break;
         }
         st.handle_timeout(d);
     }
+}
+
+/// Feed one frame the way the shell does: deadlines due first, then the frame,
+/// then drain. Returns the number of outputs.
+fn feed(st: &mut Station, t: Duration, frame: &CanFrame, mut on: impl FnMut(&Output)) -> usize {
+    fire_due(st, t);
     let _ = st.handle_frame(t, frame);
     let mut n = 0;
     while let Some(o) = st.poll_output() {
@@ -128,8 +134,9 @@ fn benches(c: &mut Criterion) {
     });
     g.finish();
 
-    // The fill ends on LS17's wet frame: the station's reaction is the close
-    // command to valve 6 (and 10, the compressor line stays shut).
+    // The fill ends on LS17's wet frame; the station's reaction is the close
+    // command to valve 6. The timed part stops at that frame, not at the
+    // commands queued after it.
     let (before_trip, i) = snapshot_before(&frames, is_ev6_close);
     let (t_trip, trip_frame) = frames[i];
     let mut g = c.benchmark_group("latency");
@@ -137,12 +144,7 @@ fn benches(c: &mut Criterion) {
         b.iter_batched_ref(
             || before_trip.clone(),
             |st| {
-                while let Some(d) = st.poll_timeout() {
-                    if d > t_trip {
-                        break;
-                    }
-                    st.handle_timeout(d);
-                }
+                fire_due(st, t_trip);
                 let _ = st.handle_frame(t_trip, black_box(&trip_frame));
                 while let Some(o) = st.poll_output() {
                     if is_ev6_close(&o) {
