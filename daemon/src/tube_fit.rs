@@ -20,10 +20,18 @@
 //!   common to all steps but grows with `Q²`, so a wrong `k` bends the flow
 //!   curve like a yield stress would, and the fit must know how far `k` may
 //!   move before it calls a curve a yield stress.
-//! - **Fit**: Levenberg–Marquardt on the free parameters, `τy` kept in
-//!   `[floor, τ_w,min)` (`floor`: the largest wall stress of a step that did
-//!   not flow) and `n` in `[0.05, 3]`; several starts in `τy`. Analytic
-//!   Jacobian of the law; `k`'s column by the chain rule through `τ_w`.
+//! - **Fit**: Levenberg–Marquardt (Nielsen's damping update) on the free
+//!   parameters, `τy` kept in `[floor, τ_w,min)` (`floor`: the largest wall
+//!   stress of a step that did not flow), `n` in `[0.05, 3]` and `k ≥ 0`; a
+//!   parameter on a bound that the step would push further out is held
+//!   there (an active set), so a fit that ends on a bound gets there in a
+//!   few steps instead of crawling along it. Analytic Jacobian of the law;
+//!   `k`'s column by the chain rule through `τ_w`. Several starts in `τy`,
+//!   the best (by χ²) first; the two-parameter laws stop after one unless
+//!   it ended on a bound of `τy`, Herschel–Bulkley once a fit is as good as
+//!   the noise allows. It stops when the linear model promises less than
+//!   `1e-6 χ²` (well under a hundredth of a standard uncertainty in any
+//!   parameter).
 //! - **Model choice**: the simplest model no richer one beats at 1 %: a
 //!   likelihood-ratio (Δχ²) test when the steps' standard errors are known,
 //!   an F-test on the residual scatter when they are not. A model is only a
@@ -39,8 +47,14 @@
 //!   Herschel–Bulkley's `u(n)` within `max_n_std`; otherwise no model.
 //! - **Uncertainty**: type A from the fit's covariance `(JᵀJ)⁻¹` (times the
 //!   Birge ratio² `χ²/ν` when the chosen model misfits at 0.1 %, or always
-//!   with unknown noise), type B (gains, zeros, tube constant) by refitting
-//!   at ±u of each from the optimum, added in quadrature.
+//!   with unknown noise); type B (gains, zeros, tube constant) to first
+//!   order, `dθ/ds = −(JᵀJ)⁻¹ Jᵀ ∂r/∂s` with `∂r/∂s` from the residuals at
+//!   ±u of each input (a refit only where ±u leaves the law's domain),
+//!   added in quadrature.
+//! - **Time** (release, 2-core VM): 13–15 µs a fit and model choice with
+//!   0.1 % noise, 4–8 steps (`cargo bench -p rheod --bench hb_peer`; it was
+//!   89–126 µs before the active set, Nielsen's update and the single
+//!   starts).
 
 use crate::rheology::{FlowCurveSetup, StepMeans};
 use crate::stats;
@@ -188,20 +202,23 @@ impl Data {
     }
 }
 
-/// Residuals (and their Jacobian rows) at `th`; `None` outside the law's
-/// domain.
+/// Residuals and their Jacobian rows at `th`, written into `r` and `rows`
+/// (cleared first, so one pair of buffers serves a whole fit without
+/// allocating); `false` outside the law's domain.
 fn residuals(
     d: &Data,
     th: &[f64; P],
     free: &[bool; P],
-    jac: Option<&mut Vec<[f64; P]>>,
-) -> Option<Vec<f64>> {
-    let m = d.m();
-    let mut r = Vec::with_capacity(m + 1);
-    let mut rows = Vec::with_capacity(m + 1);
-    for i in 0..m {
+    r: &mut Vec<f64>,
+    rows: &mut Vec<[f64; P]>,
+) -> bool {
+    r.clear();
+    rows.clear();
+    for i in 0..d.m() {
         let tw = d.tw(i, th[I_K]);
-        let lp = law(tw, th[I_TY], th[I_LNK], th[I_N])?;
+        let Some(lp) = law(tw, th[I_TY], th[I_LNK], th[I_N]) else {
+            return false;
+        };
         let sigma = if d.noise_known {
             let rp = d.var_dp[i] / (tw / d.stress_per_dp).powi(2);
             (d.rq[i] + lp.slope * lp.slope * rp).sqrt().max(1e-9)
@@ -226,10 +243,7 @@ fn residuals(
         jr[I_K] = 1.0 / d.k_prior.1;
         rows.push(jr);
     }
-    if let Some(j) = jac {
-        *j = rows;
-    }
-    Some(r)
+    true
 }
 
 fn chi2(r: &[f64]) -> f64 {
@@ -298,8 +312,10 @@ pub struct ModelFit {
     params: [f64; P],
     /// Which of them were fitted.
     free: [bool; P],
-    /// Covariance of the free parameters (compact order), unscaled.
-    cov: [[f64; P]; P],
+    /// `JᵀJ` of the free parameters (compact order) at the optimum; its
+    /// inverse, the unscaled covariance, is formed only when asked for
+    /// ([`ModelFit::cov`]), since most candidates never are.
+    normal: [[f64; P]; P],
     /// χ² (with unit weights when the noise is unknown).
     pub chi2: f64,
     /// Degrees of freedom: steps − rheological parameters.
@@ -337,12 +353,102 @@ impl ModelFit {
             .powf(1.0 / self.flow_behaviour_n())
     }
 
+    /// The unscaled covariance `(JᵀJ)⁻¹` of the free parameters (compact
+    /// order); infinite entries where `JᵀJ` is singular.
+    fn cov(&self) -> [[f64; P]; P] {
+        let np = self.free.iter().filter(|&&f| f).count();
+        let a = &self.normal;
+        let mut cov = [[f64::INFINITY; P]; P];
+        // Invert column by column on the diagonally scaled matrix (the
+        // columns' magnitudes differ by orders: Pa, ln K, n, k).
+        let mut scale = [1.0; P];
+        for p in 0..np {
+            scale[p] = a[p][p].sqrt().max(1e-300);
+        }
+        let mut sa = [[0.0; P]; P];
+        for p in 0..np {
+            for q in 0..np {
+                sa[p][q] = a[p][q] / (scale[p] * scale[q]);
+            }
+        }
+        for q in 0..np {
+            let mut e = [0.0; P];
+            e[q] = 1.0;
+            if let Some(col) = solve(sa, e, np) {
+                for p in 0..np {
+                    cov[p][q] = col[p] / (scale[p] * scale[q]);
+                }
+            }
+        }
+        cov
+    }
+
     /// Standard deviation of a parameter from the (unscaled) covariance.
     fn std_of(&self, j: usize) -> Option<f64> {
         let idx = free_index(&self.free);
         let p = idx.iter().position(|&i| i == j)?;
-        let v = self.cov[p][p];
+        let v = self.cov()[p][p];
         (v.is_finite() && v >= 0.0).then(|| v.sqrt())
+    }
+}
+
+/// Which free parameters (compact order) sit on a bound of [`project`]:
+/// `(at lower, at upper)`.
+fn at_bounds(d: &Data, th: &[f64; P], idx: &[usize]) -> ([bool; P], [bool; P]) {
+    let mut lower = [false; P];
+    let mut upper = [false; P];
+    let top = d.tw_min(th[I_K]) * (1.0 - 2e-9);
+    for (p, &j) in idx.iter().enumerate() {
+        (lower[p], upper[p]) = match j {
+            I_K => (th[I_K] <= 0.0, false),
+            I_N => (th[I_N] <= 0.05, th[I_N] >= 3.0),
+            I_TY => (th[I_TY] <= d.floor_pa, th[I_TY] >= top),
+            _ => (false, false),
+        };
+    }
+    (lower, upper)
+}
+
+/// The damped Gauss–Newton step on the free parameters (compact order),
+/// with those on a bound that the step would push further out held there
+/// (an active set: the step is then the exact one on that face, where a
+/// projected unconstrained step would crawl along it).
+fn constrained_step(
+    a: &[[f64; P]; P],
+    g: &[f64; P],
+    np: usize,
+    lambda: f64,
+    lower: &[bool; P],
+    upper: &[bool; P],
+) -> Option<[f64; P]> {
+    let mut held = [false; P];
+    loop {
+        let act: Vec<usize> = (0..np).filter(|&p| !held[p]).collect();
+        let mut step = [0.0; P];
+        if act.is_empty() {
+            return Some(step);
+        }
+        let mut al = [[0.0; P]; P];
+        let mut rhs = [0.0; P];
+        for (u, &pu) in act.iter().enumerate() {
+            for (v, &pv) in act.iter().enumerate() {
+                al[u][v] = a[pu][pv];
+            }
+            al[u][u] += lambda * a[pu][pu].max(1e-300);
+            rhs[u] = -g[pu];
+        }
+        let x = solve(al, rhs, act.len())?;
+        let mut changed = false;
+        for (u, &pu) in act.iter().enumerate() {
+            if (lower[pu] && x[u] < 0.0) || (upper[pu] && x[u] > 0.0) {
+                held[pu] = true;
+                changed = true;
+            }
+            step[pu] = x[u];
+        }
+        if !changed {
+            return Some(step);
+        }
     }
 }
 
@@ -358,21 +464,26 @@ fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<
         th[I_N] = 1.0;
     }
     project(d, &mut th);
-    let mut rows = Vec::new();
-    let mut r = residuals(d, &th, &free, Some(&mut rows))?;
+    let cap = d.m() + 1;
+    let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+    let (mut tr, mut trows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+    if !residuals(d, &th, &free, &mut r, &mut rows) {
+        return None;
+    }
     let mut c2 = chi2(&r);
+    // Levenberg–Marquardt with Nielsen's damping update (the gain ratio
+    // of actual to predicted decrease sets λ, so a large-residual fit that
+    // overshoots is damped in a step or two rather than by decades).
     let mut lambda = 1e-3;
-    for _ in 0..max_iter {
+    let mut nu = 2.0;
+    'outer: for _ in 0..max_iter {
         let (a, g) = normal_equations(&rows, &r, &idx);
-        let mut improved = false;
+        let (lower, upper) = at_bounds(d, &th, &idx);
+        let tol = 1e-10 + 1e-6 * c2;
         for _ in 0..30 {
-            let mut al = a;
-            for p in 0..np {
-                al[p][p] += lambda * a[p][p].max(1e-300);
-            }
-            let neg_g = g.map(|v| -v);
-            let Some(step) = solve(al, neg_g, np) else {
-                lambda *= 10.0;
+            let Some(step) = constrained_step(&a, &g, np, lambda, &lower, &upper) else {
+                lambda *= nu;
+                nu *= 2.0;
                 continue;
             };
             let mut trial = th;
@@ -380,51 +491,50 @@ fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<
                 trial[j] += step[p];
             }
             project(d, &mut trial);
-            let mut trial_rows = Vec::new();
-            if let Some(tr) = residuals(d, &trial, &free, Some(&mut trial_rows)) {
+            // The step actually taken, and the decrease the linear model
+            // predicts for it: −(2gᵀδ + δᵀAδ).
+            let mut delta = [0.0; P];
+            for (p, &j) in idx.iter().enumerate() {
+                delta[p] = trial[j] - th[j];
+            }
+            let mut pred = 0.0;
+            for p in 0..np {
+                let ad: f64 = (0..np).map(|q| a[p][q] * delta[q]).sum();
+                pred -= 2.0 * g[p] * delta[p] + delta[p] * ad;
+            }
+            if trial == th || pred <= tol {
+                // The model promises nothing more: converged (or every
+                // free parameter is held on a bound).
+                break 'outer;
+            }
+            if residuals(d, &trial, &free, &mut tr, &mut trows) {
                 let tc = chi2(&tr);
                 if tc.is_finite() && tc <= c2 {
-                    let done = c2 - tc <= 1e-10 * (1.0 + c2);
+                    let done = c2 - tc <= tol;
+                    let rho = (c2 - tc) / pred;
                     th = trial;
-                    r = tr;
-                    rows = trial_rows;
+                    std::mem::swap(&mut r, &mut tr);
+                    std::mem::swap(&mut rows, &mut trows);
                     c2 = tc;
-                    lambda = (lambda * 0.3).max(1e-12);
-                    improved = !done;
-                    break;
+                    lambda = (lambda * (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0)).max(1e-12);
+                    nu = 2.0;
+                    if done {
+                        break 'outer;
+                    }
+                    continue 'outer;
                 }
             }
-            lambda *= 10.0;
+            lambda *= nu;
+            nu *= 2.0;
         }
-        if !improved {
-            break;
-        }
+        break;
     }
-    let (a, _) = normal_equations(&rows, &r, &idx);
-    let mut cov = [[f64::INFINITY; P]; P];
-    // Invert column by column on the diagonally scaled matrix (the columns'
-    // magnitudes differ by orders: Pa, ln K, n, k).
-    let scale: Vec<f64> = (0..np).map(|p| a[p][p].sqrt().max(1e-300)).collect();
-    let mut sa = [[0.0; P]; P];
-    for p in 0..np {
-        for q in 0..np {
-            sa[p][q] = a[p][q] / (scale[p] * scale[q]);
-        }
-    }
-    for q in 0..np {
-        let mut e = [0.0; P];
-        e[q] = 1.0;
-        if let Some(col) = solve(sa, e, np) {
-            for p in 0..np {
-                cov[p][q] = col[p] / (scale[p] * scale[q]);
-            }
-        }
-    }
+    let (normal, _) = normal_equations(&rows, &r, &idx);
     Some(ModelFit {
         model,
         params: th,
         free,
-        cov,
+        normal,
         chi2: c2,
         dof: d.m().saturating_sub(model.parameters()),
     })
@@ -471,19 +581,84 @@ fn fit_model(d: &Data, model: Model, n0: f64, warm: &[&ModelFit]) -> Option<Mode
         };
         starts.push((ty, n));
     }
+    // Starts that coincide for this model (`n` fixed, or the same warm
+    // optimum twice) are fitted once.
+    for st in &mut starts {
+        if !model.has_n() {
+            st.1 = 1.0;
+        }
+        if !model.has_yield() {
+            st.0 = 0.0;
+        }
+    }
+    starts.dedup();
+    // Best start first (by its χ²), and no further starts once a fit is as
+    // good as the noise allows: another start could only find a minimum
+    // the data cannot tell from this one.
+    let mut ranked: Vec<(f64, [f64; P])> = starts
+        .into_iter()
+        .filter_map(|(ty, n)| {
+            let th = [ty, lnk_through(d, mid, ty, n, k)?, n, k];
+            Some((start_chi2(d, model, th)?, th))
+        })
+        .collect();
+    ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut best: Option<ModelFit> = None;
-    for (ty, n) in starts {
-        let n = if model.has_n() { n } else { 1.0 };
-        let Some(lnk) = lnk_through(d, mid, ty, n, k) else {
-            continue;
-        };
-        if let Some(f) = fit_from(d, model, [ty, lnk, n, k], 60) {
+    for (_, th) in ranked {
+        if let Some(f) = fit_from(d, model, th, 60) {
+            // The two-parameter laws are close to linear in ln γ̇ (the power
+            // law is linear at fixed k): one minimum, found from any start
+            // unless the fit ended on a bound of τy.
+            let single = model != Model::HerschelBulkley && !on_yield_bound(d, &f);
+            let good = single || adequate(d, &f);
             if best.as_ref().is_none_or(|b| f.chi2 < b.chi2) {
                 best = Some(f);
+            }
+            if good {
+                break;
             }
         }
     }
     best
+}
+
+/// Whether a fit's yield stress sits on its floor or its ceiling.
+fn on_yield_bound(d: &Data, f: &ModelFit) -> bool {
+    if !f.model.has_yield() {
+        return false;
+    }
+    let (lower, upper) = at_bounds(d, &f.params, &[I_TY]);
+    lower[0] || upper[0]
+}
+
+/// χ² of `model` at a start (projected as [`fit_from`] projects it).
+fn start_chi2(d: &Data, model: Model, mut th: [f64; P]) -> Option<f64> {
+    let free = [model.has_yield(), true, model.has_n(), d.k_prior.1 > 0.0];
+    if !model.has_yield() {
+        th[I_TY] = 0.0;
+    }
+    if !model.has_n() {
+        th[I_N] = 1.0;
+    }
+    project(d, &mut th);
+    let cap = d.m() + 1;
+    let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+    residuals(d, &th, &free, &mut r, &mut rows).then(|| chi2(&r))
+}
+
+/// Whether a fit is as good as the noise allows: χ² within its 5 % tail
+/// with known noise, a relative scatter of the rate under 1e-4 (far below
+/// any meter's) without.
+fn adequate(d: &Data, f: &ModelFit) -> bool {
+    if d.noise_known {
+        if f.dof == 0 {
+            f.chi2 <= 1.0
+        } else {
+            stats::chi2_gof_p_value(f.chi2, f.dof) >= 0.05
+        }
+    } else {
+        f.chi2 / d.m() as f64 <= 1e-8
+    }
 }
 
 /// p-value of "the richer model fits no better" between nested fits.
@@ -709,14 +884,19 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
     } else {
         f64::INFINITY
     };
+    let chosen_cov = chosen.cov();
     let mut cov = [[0.0f64; P]; P];
     for (p, &jp) in idx.iter().enumerate() {
         for (q, &jq) in idx.iter().enumerate() {
-            cov[jp][jq] = chosen.cov[p][q] * scale_a;
+            cov[jp][jq] = chosen_cov[p][q] * scale_a;
         }
     }
-    // Type B: refit at ±u of each systematic input, from the optimum; the
-    // half-differences of the parameters add as outer products.
+    // Type B, to first order (GUM): the optimum moves with a systematic
+    // input s by dθ/ds = −(JᵀJ)⁻¹ Jᵀ ∂r/∂s (the normal equations
+    // differentiated), with ∂r/∂s the central difference of the residuals
+    // at ±u, the parameters held at the optimum: two residual evaluations
+    // per input instead of two refits. Where ±u takes the optimum out of
+    // the law's domain, it refits.
     let perturb: [(f64, SetSystematic); 5] = [
         (setup.flow_zero_std_m3_s, |s, v| s.q_zero = v),
         (setup.dp_zero_std_pa, |s, v| s.dp_zero = v),
@@ -724,27 +904,58 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
         (setup.dp_gain_rel_std, |s, v| s.dp_gain = 1.0 + v),
         (setup.tube_constant_rel_std, |s, v| s.tube_const = 1.0 + v),
     ];
+    let np = idx.len();
+    let cap = m + 1;
+    let (mut r0, mut jac) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+    let (mut r_hi, mut r_lo) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+    let mut scratch = Vec::with_capacity(cap);
+    let have_jac = residuals(&d, &chosen.params, &chosen.free, &mut r0, &mut jac);
+    let residuals_at =
+        |sign: f64, u: f64, set: SetSystematic, r: &mut Vec<f64>, rows: &mut Vec<[f64; P]>| {
+            let mut s = NOMINAL;
+            set(&mut s, sign * u);
+            build_data(steps, setup, s)
+                .is_some_and(|dd| residuals(&dd, &chosen.params, &chosen.free, r, rows))
+        };
+    let refit = |sign: f64, u: f64, set: SetSystematic| {
+        let mut s = NOMINAL;
+        set(&mut s, sign * u);
+        build_data(steps, setup, s)
+            .and_then(|dd| fit_from(&dd, chosen.model, chosen.params, 20))
+            .map(|f| f.params)
+    };
     for (u, set) in perturb {
         if u == 0.0 {
             continue;
         }
-        let refit = |sign: f64| {
-            let mut s = NOMINAL;
-            set(&mut s, sign * u);
-            build_data(steps, setup, s)
-                .and_then(|dd| fit_from(&dd, chosen.model, chosen.params, 20))
-                .map(|f| f.params)
+        let linear = have_jac
+            && residuals_at(1.0, u, set, &mut r_hi, &mut scratch)
+            && residuals_at(-1.0, u, set, &mut r_lo, &mut scratch)
+            && r_hi.len() == jac.len()
+            && r_lo.len() == jac.len();
+        let dl: Option<[f64; P]> = if linear {
+            let dr: Vec<f64> = r_hi.iter().zip(&r_lo).map(|(h, l)| 0.5 * (h - l)).collect();
+            let (_, jt_dr) = normal_equations(&jac, &dr, &idx);
+            let mut full = [0.0; P];
+            for (p, &jp) in idx.iter().enumerate() {
+                full[jp] = -(0..np).map(|q| chosen_cov[p][q] * jt_dr[q]).sum::<f64>();
+            }
+            Some(full)
+        } else {
+            match (refit(1.0, u, set), refit(-1.0, u, set)) {
+                (Some(hi), Some(lo)) => Some(std::array::from_fn(|j| 0.5 * (hi[j] - lo[j]))),
+                _ => None,
+            }
         };
-        match (refit(1.0), refit(-1.0)) {
-            (Some(hi), Some(lo)) => {
-                let dl: Vec<f64> = (0..P).map(|j| 0.5 * (hi[j] - lo[j])).collect();
+        match dl {
+            Some(dl) => {
                 for a in 0..P {
                     for b in 0..P {
                         cov[a][b] += dl[a] * dl[b];
                     }
                 }
             }
-            _ => cov = [[f64::INFINITY; P]; P],
+            None => cov = [[f64::INFINITY; P]; P],
         }
     }
     let coverage_95 = if nk {
@@ -929,6 +1140,61 @@ mod tests {
         let pl = law(tw, 0.0, lnk, n).unwrap().ln_rate.exp();
         let expect = 4.0 * n / (3.0 * n + 1.0) * (tw / 0.3f64).powf(1.0 / n);
         assert!((pl / expect - 1.0).abs() < 1e-12);
+    }
+
+    /// The first-order type B (one residual evaluation at ±u per input)
+    /// against the definition it approximates: refit the steps with each
+    /// systematic input moved by ±u and take the half-differences.
+    #[test]
+    fn first_order_type_b_matches_refits() {
+        let steps = exact_steps(5.0, 0.3, 0.6, &[6.5, 9.0, 12.5, 17.0, 24.0], 1e-3);
+        let mut with_b = setup();
+        with_b.flow_gain_rel_std = 2e-3;
+        with_b.dp_gain_rel_std = 1e-3;
+        with_b.dp_zero_std_pa = 5.0;
+        with_b.flow_zero_std_m3_s = 1e-9;
+        with_b.tube_constant_rel_std = 2e-3;
+        let a_only = fit(&steps, &setup()).unwrap();
+        let both = fit(&steps, &with_b).unwrap();
+        assert_eq!(both.model, Some(Model::HerschelBulkley));
+        let chosen = &a_only.fit;
+        let sets: [(f64, SetSystematic); 5] = [
+            (1e-9, |s, v| s.q_zero = v),
+            (5.0, |s, v| s.dp_zero = v),
+            (2e-3, |s, v| s.q_gain = 1.0 + v),
+            (1e-3, |s, v| s.dp_gain = 1.0 + v),
+            (2e-3, |s, v| s.tube_const = 1.0 + v),
+        ];
+        let mut var_b = [0.0; 3];
+        for (u, set) in sets {
+            let at = |sign: f64| {
+                let mut sy = NOMINAL;
+                set(&mut sy, sign * u);
+                let d = build_data(&steps, &with_b, sy).unwrap();
+                fit_from(&d, chosen.model, chosen.params, 200)
+                    .unwrap()
+                    .params
+            };
+            let (hi, lo) = (at(1.0), at(-1.0));
+            for (v, j) in var_b.iter_mut().zip([I_TY, I_LNK, I_N]) {
+                *v += (0.5 * (hi[j] - lo[j])).powi(2);
+            }
+        }
+        let type_b = |tot: Option<f64>, a: Option<f64>| {
+            (tot.unwrap().powi(2) - a.unwrap().powi(2)).max(0.0).sqrt()
+        };
+        let got = [
+            type_b(both.yield_stress_std_pa(), a_only.yield_stress_std_pa()),
+            type_b(both.ln_k_std(), a_only.ln_k_std()),
+            type_b(both.flow_behaviour_n_std(), a_only.flow_behaviour_n_std()),
+        ];
+        for (g, v) in got.iter().zip(var_b) {
+            let want = v.sqrt();
+            assert!(
+                want > 0.0 && (g / want - 1.0).abs() < 0.02,
+                "{got:?} vs {var_b:?}"
+            );
+        }
     }
 
     #[test]
