@@ -51,7 +51,7 @@
 //!   order, `dθ/ds = −(JᵀJ)⁻¹ Jᵀ ∂r/∂s` with `∂r/∂s` from the residuals at
 //!   ±u of each input (a refit only where ±u leaves the law's domain),
 //!   added in quadrature.
-//! - **Time** (release, 2-core VM): 13–15 µs a fit and model choice with
+//! - **Time** (release, 2-core VM): 9–11 µs a fit and model choice with
 //!   0.1 % noise, 4–8 steps (`cargo bench -p rheod --bench hb_peer`; it was
 //!   89–126 µs before the active set, Nielsen's update and the single
 //!   starts).
@@ -133,26 +133,57 @@ struct LawPoint {
     slope: f64,
 }
 
+/// What [`law`] needs of `n` alone, formed once per parameter set rather
+/// than once per step: `m = 1/n` and the reciprocals of `3 + m`, `2 + m`,
+/// `1 + m`.
+#[derive(Debug, Clone, Copy)]
+struct LawIndex {
+    n: f64,
+    m: f64,
+    r3: f64,
+    r2: f64,
+    r1: f64,
+}
+
+impl LawIndex {
+    fn new(n: f64) -> LawIndex {
+        let m = 1.0 / n;
+        LawIndex {
+            n,
+            m,
+            r3: 1.0 / (3.0 + m),
+            r2: 1.0 / (2.0 + m),
+            r1: 1.0 / (1.0 + m),
+        }
+    }
+}
+
 fn law(tw: f64, ty: f64, lnk: f64, n: f64) -> Option<LawPoint> {
-    let m = 1.0 / n;
+    law_at(tw, ty, lnk, &LawIndex::new(n))
+}
+
+fn law_at(tw: f64, ty: f64, lnk: f64, ix: &LawIndex) -> Option<LawPoint> {
+    let LawIndex { n, m, r3, r2, r1 } = *ix;
     let x = ty / tw;
     let u = 1.0 - x;
     if !(tw > 0.0 && u > 0.0 && n > 0.0) {
         return None;
     }
-    let b = u * u / (3.0 + m) + 2.0 * x * u / (2.0 + m) + x * x / (1.0 + m);
-    let b_x = -2.0 * u / (3.0 + m) + 2.0 * (1.0 - 2.0 * x) / (2.0 + m) + 2.0 * x / (1.0 + m);
-    let b_m =
-        -u * u / (3.0 + m).powi(2) - 2.0 * x * u / (2.0 + m).powi(2) - x * x / (1.0 + m).powi(2);
+    let b = u * u * r3 + 2.0 * x * u * r2 + x * x * r1;
+    let b_x = -2.0 * u * r3 + 2.0 * (1.0 - 2.0 * x) * r2 + 2.0 * x * r1;
+    let b_m = -u * u * r3 * r3 - 2.0 * x * u * r2 * r2 - x * x * r1 * r1;
+    let ln_u = u.ln();
     let l = tw.ln() - lnk;
-    let ln_rate = 4f64.ln() + m * l + (1.0 + m) * u.ln() + b.ln();
-    let d_m = l + u.ln() + b_m / b;
+    let ln_rate = std::f64::consts::LN_2 * 2.0 + m * l + (1.0 + m) * ln_u + b.ln();
+    let inv_b = 1.0 / b;
+    let inv_u = 1.0 / u;
+    let d_m = l + ln_u + b_m * inv_b;
     Some(LawPoint {
         ln_rate,
-        d_ty: (-(1.0 + m) / u + b_x / b) / tw,
+        d_ty: (-(1.0 + m) * inv_u + b_x * inv_b) / tw,
         d_lnk: -m,
-        d_n: -d_m / (n * n),
-        slope: m + x * ((1.0 + m) / u - b_x / b),
+        d_n: -d_m * m * m,
+        slope: m + x * ((1.0 + m) * inv_u - b_x * inv_b),
     })
 }
 
@@ -214,9 +245,10 @@ fn residuals(
 ) -> bool {
     r.clear();
     rows.clear();
+    let ix = LawIndex::new(th[I_N]);
     for i in 0..d.m() {
         let tw = d.tw(i, th[I_K]);
-        let Some(lp) = law(tw, th[I_TY], th[I_LNK], th[I_N]) else {
+        let Some(lp) = law_at(tw, th[I_TY], th[I_LNK], &ix) else {
             return false;
         };
         let sigma = if d.noise_known {
@@ -275,6 +307,42 @@ fn solve(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
         x[c] = (b[c] - s) / a[c][c];
     }
     Some(x)
+}
+
+/// Solve `a x = b` for a symmetric positive-definite `a` (the damped normal
+/// matrix) by Cholesky; `None` when `a` is not positive definite.
+fn solve_spd(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
+    for c in 0..n {
+        let mut diag = a[c][c];
+        for k in 0..c {
+            diag -= a[c][k] * a[c][k];
+        }
+        if !(diag > 1e-300) || !diag.is_finite() {
+            return None;
+        }
+        let l = diag.sqrt();
+        a[c][c] = l;
+        for r in c + 1..n {
+            let mut v = a[r][c];
+            for k in 0..c {
+                v -= a[r][k] * a[c][k];
+            }
+            a[r][c] = v / l;
+        }
+    }
+    for c in 0..n {
+        for k in 0..c {
+            b[c] -= a[c][k] * b[k];
+        }
+        b[c] /= a[c][c];
+    }
+    for c in (0..n).rev() {
+        for k in c + 1..n {
+            b[c] -= a[k][c] * b[k];
+        }
+        b[c] /= a[c][c];
+    }
+    Some(b)
 }
 
 fn free_index(free: &[bool; P]) -> Vec<usize> {
@@ -374,7 +442,7 @@ impl ModelFit {
         for q in 0..np {
             let mut e = [0.0; P];
             e[q] = 1.0;
-            if let Some(col) = solve(sa, e, np) {
+            if let Some(col) = solve_spd(sa, e, np).or_else(|| solve(sa, e, np)) {
                 for p in 0..np {
                     cov[p][q] = col[p] / (scale[p] * scale[q]);
                 }
@@ -423,7 +491,13 @@ fn constrained_step(
 ) -> Option<[f64; P]> {
     let mut held = [false; P];
     loop {
-        let act: Vec<usize> = (0..np).filter(|&p| !held[p]).collect();
+        let mut act_buf = [0usize; P];
+        let mut na = 0;
+        for p in (0..np).filter(|&p| !held[p]) {
+            act_buf[na] = p;
+            na += 1;
+        }
+        let act = &act_buf[..na];
         let mut step = [0.0; P];
         if act.is_empty() {
             return Some(step);
@@ -437,7 +511,7 @@ fn constrained_step(
             al[u][u] += lambda * a[pu][pu].max(1e-300);
             rhs[u] = -g[pu];
         }
-        let x = solve(al, rhs, act.len())?;
+        let x = solve_spd(al, rhs, act.len())?;
         let mut changed = false;
         for (u, &pu) in act.iter().enumerate() {
             if (lower[pu] && x[u] < 0.0) || (upper[pu] && x[u] > 0.0) {
@@ -975,7 +1049,7 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
         misfit,
         birge2,
         fit: chosen,
-        candidates: candidates.clone(),
+        candidates,
     })
 }
 
