@@ -75,11 +75,6 @@ impl TubeGeometry {
     }
 }
 
-/// Rabinowitsch–Mooney: true wall shear rate from the apparent one.
-pub fn true_wall_shear_rate_1_s(apparent_1_s: f64, n_prime: f64) -> f64 {
-    apparent_1_s * (3.0 * n_prime + 1.0) / (4.0 * n_prime)
-}
-
 /// Power-law consistency `K = K' (4n/(3n+1))ⁿ` from the flow-curve intercept.
 pub fn consistency_from_k_prime(k_prime: f64, n: f64) -> f64 {
     k_prime * (4.0 * n / (3.0 * n + 1.0)).powf(n)
@@ -299,10 +294,11 @@ pub struct FlowCurve {
     pub shear_rate_range_1_s: Option<(f64, f64)>,
 }
 
-const OUT_VISC_REF: usize = 0;
-const OUT_N: usize = 1;
-const OUT_K: usize = 2;
-const OUT_MEAN_VISC: usize = 3;
+const OUT_N: usize = 0;
+const OUT_K: usize = 1;
+const OUT_MEAN_VISC: usize = 2;
+/// First of the per-step viscosities.
+const OUT_STEPS: usize = 3;
 
 /// Evaluate the flow curve at perturbable inputs. `x` layout:
 /// `[Q_1..Q_m, Δp_1..Δp_m, q_zero, dp_zero, q_gain, dp_gain, k, tube_const, ρ]`.
@@ -334,7 +330,7 @@ fn curve_outputs(
     }
     let sw: f64 = mean_w.iter().sum();
     let mean_visc = visc.iter().zip(mean_w).map(|(v, w)| v * w).sum::<f64>() / sw;
-    let mut out = vec![f64::NAN; 4];
+    let mut out = vec![f64::NAN; OUT_STEPS];
     out[OUT_MEAN_VISC] = mean_visc;
     if let Some(fit) = fit_line(&ln_g, &ln_t, fit_w) {
         let n = fit.slope;
@@ -343,7 +339,6 @@ fn curve_outputs(
             let k_cons = consistency_from_k_prime(k_prime, n);
             out[OUT_N] = n;
             out[OUT_K] = k_cons;
-            out[OUT_VISC_REF] = k_cons * setup.reference_shear_rate_1_s.powf(n - 1.0);
         }
     }
     if per_step {
@@ -411,12 +406,12 @@ pub fn flow_curve(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<FlowCur
     let mut derived = Vec::with_capacity(m);
     for (i, s) in steps.iter().enumerate() {
         let ke = tube.kinetic_energy_pa(setup.entrance_loss_k, setup.density_kg_m3, s.flow_m3_s);
-        let visc = y[4 + i];
+        let visc = y[OUT_STEPS + i];
         let gamma_a = tube.apparent_shear_rate_1_s(s.flow_m3_s);
         derived.push(StepDerived {
             kinetic_energy_pa: ke,
             viscosity_pa_s: visc,
-            viscosity_std_pa_s: uy[4 + i],
+            viscosity_std_pa_s: uy[OUT_STEPS + i],
             wall_shear_stress_pa: tube.wall_shear_stress_pa(s.dp_pa - ke),
             apparent_shear_rate_1_s: gamma_a,
             true_shear_rate_1_s: chosen.map(|t| t.wall_shear_rates_1_s[i]),
