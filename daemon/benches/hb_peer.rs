@@ -37,6 +37,7 @@
 // run from tests/peer.rs.
 #[allow(unused_imports)]
 mod peer;
+mod svg;
 
 use rheod::rheology::{FlowCurveSetup, StepMeans, TubeGeometry};
 use rheod::tube_fit::{self, Model};
@@ -625,23 +626,16 @@ fn chart(pooled: &[Row]) -> String {
         times.iter().copied().fold(f64::INFINITY, f64::min),
         times.iter().copied().fold(0.0, f64::max),
     );
-    let (x0, x1) = (
-        t0.log10().floor(),
-        t1.log10().ceil().max(t0.log10().floor() + 1.0),
-    );
+    let (x0, x1) = svg::decades(t0, t1);
     // Errors below this (ours on exact data: ~1e-13 %) are drawn on the
     // floor of the axis.
     let floor = 1e-3;
     let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="22" font-size="15" text-anchor="middle">Herschel–Bulkley tube fit against the peer: 95th-percentile error against time per fit</text>"#,
-        w / 2.0
+    svg::page(
+        &mut s,
+        w,
+        h,
+        "Herschel–Bulkley tube fit against the peer: 95th-percentile error against time per fit",
     );
     for (k, method) in charted.iter().enumerate() {
         let lx = 20.0 + 150.0 * k as f64;
@@ -669,31 +663,12 @@ fn chart(pooled: &[Row]) -> String {
             .collect();
         let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
         let hi = vals.iter().copied().fold(0.0, f64::max);
-        let (e0, e1) = (
-            lo.log10().floor(),
-            hi.log10().ceil().max(lo.log10().floor() + 1.0),
-        );
+        let (e0, e1) = svg::decades(lo, hi);
         let x = |t: f64| ox + m + (t.log10().clamp(x0, x1) - x0) / (x1 - x0) * (pw - 1.5 * m);
         let y = |v: f64| {
             oy + ph - m - (v.max(floor).log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m)
         };
-        let _ = writeln!(
-            s,
-            r#"<text x="{}" y="{}" font-size="12" text-anchor="middle">{panel}</text>"#,
-            ox + pw / 2.0,
-            oy + 16.0
-        );
-        for k in (e0 as i32)..=(e1 as i32) {
-            let py = y(10f64.powi(k));
-            let _ = writeln!(
-                s,
-                r##"<line x1="{}" y1="{py}" x2="{}" y2="{py}" stroke="#ddd"/><text x="{}" y="{}" text-anchor="end">1e{k}</text>"##,
-                ox + m,
-                ox + pw - 0.5 * m,
-                ox + m - 4.0,
-                py + 4.0
-            );
-        }
+        svg::log_panel(&mut s, panel, ox, oy, pw, m, (e0, e1), y);
         for k in (x0 as i32)..=(x1 as i32) {
             let px = x(10f64.powi(k));
             let _ = writeln!(

@@ -20,6 +20,8 @@
 //! `cargo bench -p rheod --bench sweep` (about 4 min on 2 cores);
 //! `SWEEP_SEEDS=4 cargo bench -p rheod --bench sweep` for a quick look.
 
+mod svg;
+
 use device_sim::fluid::Rheology;
 use device_sim::Scene;
 use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth};
@@ -713,16 +715,7 @@ fn chart<const K: usize>(
         .fold(0.0, f64::max)
         * 1.05;
     let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{title}</text>"#,
-        w / 2.0
-    );
+    svg::page(&mut s, w, h, title);
     for (k, fluid) in fluids.iter().enumerate() {
         let lx = 20.0 + legend_step * k as f64;
         let _ = writeln!(
@@ -756,31 +749,12 @@ fn chart<const K: usize>(
             .fold(f64::INFINITY, f64::min)
             .min(targets[pi]);
         let hi = vals.iter().copied().fold(0.0, f64::max).max(targets[pi]);
-        let (e0, e1) = (
-            lo.log10().floor(),
-            hi.log10().ceil().max(lo.log10().floor() + 1.0),
-        );
+        let (e0, e1) = svg::decades(lo, hi);
         let x = |p: f64| ox + m + p / pmax * (pw - 1.5 * m);
         let y = |e: f64| {
             oy + ph - m - (e.max(1e-12).log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m)
         };
-        let _ = writeln!(
-            s,
-            r#"<text x="{}" y="{}" font-size="12" text-anchor="middle">{panel}</text>"#,
-            ox + pw / 2.0,
-            oy + 16.0
-        );
-        for k in (e0 as i32)..=(e1 as i32) {
-            let py = y(10f64.powi(k));
-            let _ = writeln!(
-                s,
-                r##"<line x1="{}" y1="{py}" x2="{}" y2="{py}" stroke="#ddd"/><text x="{}" y="{}" text-anchor="end">1e{k}</text>"##,
-                ox + m,
-                ox + pw - 0.5 * m,
-                ox + m - 4.0,
-                py + 4.0
-            );
-        }
+        svg::log_panel(&mut s, panel, ox, oy, pw, m, (e0, e1), y);
         let step = if pmax > 600.0 {
             200.0
         } else if pmax > 300.0 {

@@ -312,35 +312,28 @@ fn solve(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
 /// Solve `a x = b` for a symmetric positive-definite `a` (the damped normal
 /// matrix) by Cholesky; `None` when `a` is not positive definite.
 fn solve_spd(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
+    // Lower factor L in place: a = L Lᵀ.
     for c in 0..n {
-        let mut diag = a[c][c];
-        for k in 0..c {
-            diag -= a[c][k] * a[c][k];
-        }
-        if !(diag > 1e-300) || !diag.is_finite() {
+        let row_c = a[c];
+        let diag = row_c[c] - row_c[..c].iter().map(|v| v * v).sum::<f64>();
+        if diag.is_nan() || diag <= 1e-300 || diag.is_infinite() {
             return None;
         }
         let l = diag.sqrt();
         a[c][c] = l;
-        for r in c + 1..n {
-            let mut v = a[r][c];
-            for k in 0..c {
-                v -= a[r][k] * a[c][k];
-            }
-            a[r][c] = v / l;
+        for row in &mut a[c + 1..n] {
+            let dot: f64 = row[..c].iter().zip(&row_c[..c]).map(|(x, y)| x * y).sum();
+            row[c] = (row[c] - dot) / l;
         }
     }
+    // L y = b, then Lᵀ x = y.
     for c in 0..n {
-        for k in 0..c {
-            b[c] -= a[c][k] * b[k];
-        }
-        b[c] /= a[c][c];
+        let dot: f64 = a[c][..c].iter().zip(&b[..c]).map(|(x, y)| x * y).sum();
+        b[c] = (b[c] - dot) / a[c][c];
     }
     for c in (0..n).rev() {
-        for k in c + 1..n {
-            b[c] -= a[k][c] * b[k];
-        }
-        b[c] /= a[c][c];
+        let dot: f64 = (c + 1..n).map(|k| a[k][c] * b[k]).sum();
+        b[c] = (b[c] - dot) / a[c][c];
     }
     Some(b)
 }
@@ -526,11 +519,10 @@ fn constrained_step(
     }
 }
 
-fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<ModelFit> {
+/// A model's free parameters, and a start with its fixed ones set (`τy`
+/// 0, `n` 1) and projected into the bounds.
+fn model_start(d: &Data, model: Model, mut th: [f64; P]) -> ([bool; P], [f64; P]) {
     let free = [model.has_yield(), true, model.has_n(), d.k_prior.1 > 0.0];
-    let idx = free_index(&free);
-    let np = idx.len();
-    let mut th = start;
     if !model.has_yield() {
         th[I_TY] = 0.0;
     }
@@ -538,6 +530,13 @@ fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<
         th[I_N] = 1.0;
     }
     project(d, &mut th);
+    (free, th)
+}
+
+fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<ModelFit> {
+    let (free, mut th) = model_start(d, model, start);
+    let idx = free_index(&free);
+    let np = idx.len();
     let cap = d.m() + 1;
     let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
     let (mut tr, mut trows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
@@ -706,15 +705,8 @@ fn on_yield_bound(d: &Data, f: &ModelFit) -> bool {
 }
 
 /// χ² of `model` at a start (projected as [`fit_from`] projects it).
-fn start_chi2(d: &Data, model: Model, mut th: [f64; P]) -> Option<f64> {
-    let free = [model.has_yield(), true, model.has_n(), d.k_prior.1 > 0.0];
-    if !model.has_yield() {
-        th[I_TY] = 0.0;
-    }
-    if !model.has_n() {
-        th[I_N] = 1.0;
-    }
-    project(d, &mut th);
+fn start_chi2(d: &Data, model: Model, start: [f64; P]) -> Option<f64> {
+    let (free, th) = model_start(d, model, start);
     let cap = d.m() + 1;
     let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
     residuals(d, &th, &free, &mut r, &mut rows).then(|| chi2(&r))
