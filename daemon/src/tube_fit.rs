@@ -357,11 +357,17 @@ fn normal_equations(rows: &[[f64; P]], r: &[f64], idx: &[usize]) -> ([[f64; P]; 
     (a, g)
 }
 
-fn project(d: &Data, th: &mut [f64; P]) {
+/// Bring `th` into the bounds; `τy` stays 0 for a model without one (a
+/// floor on `τy` does not give a Newtonian fluid an offset).
+fn project(d: &Data, th: &mut [f64; P], yield_free: bool) {
     th[I_K] = th[I_K].max(0.0);
     th[I_N] = th[I_N].clamp(0.05, 3.0);
-    let top = d.tw_min(th[I_K]) * (1.0 - 1e-9);
-    th[I_TY] = th[I_TY].min(top).max(d.floor_pa);
+    th[I_TY] = if yield_free {
+        let top = d.tw_min(th[I_K]) * (1.0 - 1e-9);
+        th[I_TY].min(top).max(d.floor_pa)
+    } else {
+        0.0
+    };
 }
 
 /// One model's fit.
@@ -529,7 +535,7 @@ fn model_start(d: &Data, model: Model, mut th: [f64; P]) -> ([bool; P], [f64; P]
     if !model.has_n() {
         th[I_N] = 1.0;
     }
-    project(d, &mut th);
+    project(d, &mut th, model.has_yield());
     (free, th)
 }
 
@@ -563,7 +569,7 @@ fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<
             for (p, &j) in idx.iter().enumerate() {
                 trial[j] += step[p];
             }
-            project(d, &mut trial);
+            project(d, &mut trial, free[I_TY]);
             // The step actually taken, and the decrease the linear model
             // predicts for it: −(2gᵀδ + δᵀAδ).
             let mut delta = [0.0; P];
@@ -861,7 +867,9 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
     // Simplest first; Herschel–Bulkley starts from the two-parameter optima.
     let mut candidates: Vec<ModelFit> = Vec::with_capacity(4);
     for md in Model::ALL {
-        if m < md.min_steps() || (yield_known && !md.has_yield() && m >= 3) {
+        // A step that did not flow rules out the models without a yield
+        // stress, however few steps flowed.
+        if m < md.min_steps() || (yield_known && !md.has_yield()) {
             continue;
         }
         let warm: Vec<&ModelFit> = if md == Model::HerschelBulkley {
@@ -1338,5 +1346,9 @@ mod tests {
         assert!(f.fit.yield_stress_pa() >= 4.0);
         s.yield_floor_pa = 7.0; // above the first flowing step: inconsistent
         assert!(fit(&steps, &s).is_none());
+        // Two flowing steps above a floor: too few for a yield-stress model,
+        // and no model without one may be claimed (nor given an offset).
+        s.yield_floor_pa = 4.0;
+        assert!(fit(&steps[..2], &s).is_none());
     }
 }
