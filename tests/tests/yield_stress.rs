@@ -9,7 +9,9 @@
 //! steps the plan placed. For every cycle after the survey the test asks
 //! what a mud engineer relies on: the model named right, `τy`, `n` and the
 //! viscosity at the reported rate near the truth, and the 95 % intervals
-//! holding it as often as they say.
+//! holding it as often as they say. And for every cycle, the survey and
+//! raised ones too: no unflagged value more than four standard
+//! uncertainties from its truth.
 
 use device_sim::Scene;
 use rheo_integration_tests::{run_cycles, started};
@@ -32,6 +34,60 @@ struct Tally {
     visc_z2: f64,
     ty_z2: f64,
     n_z2: f64,
+    /// Over every cycle (survey and raised ones too): unflagged values off
+    /// their truth by more than `GROSS_Z` of their stated uncertainty.
+    all_cycles: usize,
+    gross: Vec<String>,
+}
+
+/// A value this many standard uncertainties off is wrong, not unlucky
+/// (6e-5 of a normal's mass lies beyond).
+const GROSS_Z: f64 = 4.0;
+
+/// Whether any unflagged value of `r` is off its truth by more than its
+/// uncertainty allows: the question for every cycle, whatever planned its
+/// steps.
+fn gross(t: &mut Tally, scene: &Scene, r: &CycleRecord, seed: u64) {
+    t.all_cycles += 1;
+    if !r.flags.is_empty() {
+        return;
+    }
+    let truth = truth(&scene.fluid, r.reference_shear_rate_1_s);
+    let checks = [
+        (
+            "viscosity",
+            r.viscosity_pa_s,
+            r.viscosity_std_pa_s,
+            truth.viscosity_pa_s,
+        ),
+        (
+            "τy",
+            r.yield_stress_pa,
+            r.yield_stress_std_pa,
+            truth.yield_stress_pa,
+        ),
+        (
+            "n",
+            r.flow_behaviour_n,
+            r.flow_behaviour_n_std,
+            truth.flow_behaviour_n,
+        ),
+    ];
+    for (what, v, s, want) in checks {
+        // A value without its uncertainty must be exact (n = 1 of a
+        // Newtonian or Bingham model, τy = 0 of one without a yield stress).
+        let off = match (v, s) {
+            (Some(v), Some(s)) => (v - want).abs() > GROSS_Z * s,
+            (Some(v), None) => (v - want).abs() > 1e-9 * want.abs().max(1.0),
+            (None, _) => false,
+        };
+        if off {
+            t.gross.push(format!(
+                "seed {seed} cycle {} ({:?}): {what} {v:?} ± {s:?} against {want}",
+                r.cycle, r.step_plan
+            ));
+        }
+    }
 }
 
 fn tally(scene_name: &str, seeds: u64, cycles: usize) -> Tally {
@@ -45,6 +101,9 @@ fn tally(scene_name: &str, seeds: u64, cycles: usize) -> Tally {
         scene.calibration.entrance_loss_k_std = rheod::StationConfig::default().entrance_loss_k_std;
         let mut h = started(&scene);
         let records = run_cycles(&mut h, cycles, 400 * cycles as u64);
+        for r in &records {
+            gross(&mut t, &scene, r, seed);
+        }
         for r in records
             .iter()
             .filter(|r| matches!(r.step_plan, StepSource::Adapted { .. }))
@@ -137,6 +196,13 @@ fn check(scene_name: &str) {
     assert!(
         t.cycles as u64 >= seeds,
         "{scene_name}: the plan adapted in too few cycles: {t:?}"
+    );
+    assert!(
+        t.gross.is_empty(),
+        "{scene_name}: {} of {} cycles have an unflagged value off by more than {GROSS_Z} σ: {:?}",
+        t.gross.len(),
+        t.all_cycles,
+        &t.gross[..t.gross.len().min(10)]
     );
     assert!(pct(t.model_right, t.cycles) >= 95.0, "{scene_name}: {t:?}");
     assert!(t.visc_err_max < 0.01, "{scene_name}: {t:?}");
