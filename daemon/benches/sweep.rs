@@ -6,7 +6,8 @@
 //! a step's steady data, and settling time (the rest's minimum and the gas
 //! check after the weigh), for water, oil and two muds. Helical channel: every
 //! combination of the number of valve-8 openings, their spacing (the sweep's
-//! shape) and the length of one point, for a Newtonian oil and two muds.
+//! shape) and the length of one point, for a Newtonian oil, two power-law
+//! muds and a Herschel–Bulkley mud (its yield-stress table built first).
 //!
 //! For each setting and fluid, `SEEDS` seeds of the noise, each run for
 //! `CYCLES` measurements: the period (median gap between records) and the
@@ -46,6 +47,8 @@ const MARSH_DENSITY_P95_PCT: f64 = 0.2;
 const MARSH_YIELD_P95_PCT: f64 = 5.0;
 const HELICAL_N_P95: f64 = 0.02;
 const HELICAL_M_P95_PCT: f64 = 5.0;
+/// Issue 13: τy within 5 % on the helical channel too.
+const HELICAL_YIELD_P95_PCT: f64 = 5.0;
 const MARSH_TARGETS: [f64; 5] = [
     MARSH_VISCOSITY_P95_PCT,
     MARSH_N_P95,
@@ -53,7 +56,7 @@ const MARSH_TARGETS: [f64; 5] = [
     MARSH_DENSITY_P95_PCT,
     MARSH_YIELD_P95_PCT,
 ];
-const HELICAL_TARGETS: [f64; 2] = [HELICAL_N_P95, HELICAL_M_P95_PCT];
+const HELICAL_TARGETS: [f64; 3] = [HELICAL_N_P95, HELICAL_M_P95_PCT, HELICAL_YIELD_P95_PCT];
 
 /// A recommended setting keeps every p95 within this fraction of its target:
 /// the 95th percentile of 100 cycles is itself uncertain by about ±20 %.
@@ -77,7 +80,15 @@ const MARSH_FLUIDS: [&str; 6] = [
     "mud-herschel-bulkley",
     "mud-hb-weighted",
 ];
-const HELICAL_FLUIDS: [&str; 3] = ["helical-oil", "helical-mud", "helical-mud-n0.7"];
+/// The helical fluids with a yield stress: swept and charted, not used to
+/// choose the default (see `main`).
+const HELICAL_YIELD_FLUIDS: [&str; 1] = ["helical-hb-mud"];
+const HELICAL_FLUIDS: [&str; 4] = [
+    "helical-oil",
+    "helical-mud",
+    "helical-mud-n0.7",
+    "helical-hb-mud",
+];
 
 /// Level sensor LS17 heights (m); tank 15 is 5e-3 m², LS18 at 0.03 m.
 const LS17_M: [f64; 3] = [0.06, 0.09, 0.12];
@@ -360,11 +371,11 @@ fn helical_config(scene: &Scene, s: &HelicalSetting) -> HelicalConfig {
     cfg
 }
 
-/// One row of the helical CSV: n, M %.
+/// One row of the helical CSV: n, M %, τy %.
 struct HelicalRow {
     setting: HelicalSetting,
     fluid: &'static str,
-    out: Outcome<2>,
+    out: Outcome<3>,
 }
 
 fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: usize) -> HelicalRow {
@@ -376,6 +387,10 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
             .expect("one station");
         let mut h = Harness::with_stations(&scene, set).expect("harness");
+        // The yield-stress table (built once per aspect ratio in the
+        // process). One that cannot be built leaves the station as a real
+        // one would be: fitting without a yield stress, flagged.
+        let _ = h.build_hb_tables();
         h.command(OperatorCommand::Start);
         let limit = Duration::from_secs(600 * intervals as u64);
         while h.intervals().len() < intervals && h.now() < limit {
@@ -391,6 +406,12 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
                         r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
                         r.consistency_m_pa_sn
                             .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
+                        if t.yield_stress_pa > 0.0 {
+                            r.yield_stress_pa
+                                .map(|y| 100.0 * (y / t.yield_stress_pa - 1.0))
+                        } else {
+                            Some(0.0)
+                        },
                     ],
                 )
             }),
@@ -601,7 +622,8 @@ fn main() {
         let rows = parallel(&jobs, |&(fluid, s)| run_helical(fluid, s, seeds, intervals));
         let mut csv = String::from(
             "openings,shape,openings_pct,point_s,fluid,period_s,measured,missing,\
-             n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct\n",
+             n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct,\
+             yield_err_median_pct,yield_err_p95_pct\n",
         );
         for r in &rows {
             let s = r.setting;
@@ -627,18 +649,47 @@ fn main() {
             chunks.len(),
             HELICAL_FLUIDS.len()
         );
+        // The setting is chosen over the fluids without a yield stress: no
+        // setting of this family meets the targets on the Herschel–Bulkley
+        // mud (its best is printed below, and charted with the rest).
+        let chosen_over = |r: &&HelicalRow| !HELICAL_YIELD_FLUIDS.contains(&r.fluid);
         let cands: Vec<(f64, f64, usize)> = chunks
             .iter()
             .enumerate()
             .filter(|(_, c)| c[0].setting.openings >= MIN_OPENINGS_RECOMMENDED)
             .map(|(i, c)| {
                 (
-                    c.iter().map(|r| r.out.period_s).fold(0.0, f64::max),
-                    worst_of(c.iter().map(|r| &r.out), &HELICAL_TARGETS),
+                    c.iter()
+                        .filter(chosen_over)
+                        .map(|r| r.out.period_s)
+                        .fold(0.0, f64::max),
+                    worst_of(c.iter().filter(chosen_over).map(|r| &r.out), &HELICAL_TARGETS),
                     i,
                 )
             })
             .collect();
+        for fluid in HELICAL_YIELD_FLUIDS {
+            let best = rows
+                .iter()
+                .filter(|r| r.fluid == fluid)
+                .min_by(|a, b| {
+                    a.out
+                        .worst(&HELICAL_TARGETS)
+                        .total_cmp(&b.out.worst(&HELICAL_TARGETS))
+                });
+            if let Some(r) = best {
+                println!(
+                    "helical: best for {fluid}: {:?} (openings {:?}), interval {:.1} s, p95 n {:.4}, M {:.2} %, τy {:.2} %, worst p95/target {:.2}",
+                    r.setting,
+                    openings(&r.setting),
+                    r.out.period_s,
+                    r.out.errors[0].1,
+                    r.out.errors[1].1,
+                    r.out.errors[2].1,
+                    r.out.worst(&HELICAL_TARGETS)
+                );
+            }
+        }
         let mut highlight = Vec::new();
         match recommend(&cands) {
             Some((p, w, i)) => {
@@ -650,8 +701,12 @@ fn main() {
                 );
                 for r in chunks[i] {
                     println!(
-                        "  {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
-                        r.fluid, r.out.period_s, r.out.errors[0].1, r.out.errors[1].1
+                        "  {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %, τy {:.2} %",
+                        r.fluid,
+                        r.out.period_s,
+                        r.out.errors[0].1,
+                        r.out.errors[1].1,
+                        r.out.errors[2].1
                     );
                 }
             }
@@ -659,7 +714,7 @@ fn main() {
         }
         let svg = chart(
             "Helical channel: 95th-percentile error against interval",
-            &["n (absolute)", "M (%)"],
+            &["n (absolute)", "M (%)", "τy (%)"],
             &HELICAL_FLUIDS,
             &rows.iter().map(|r| (r.fluid, &r.out)).collect::<Vec<_>>(),
             &HELICAL_TARGETS,
@@ -672,8 +727,13 @@ fn main() {
             if openings(&s) == d.sweep_openings_pct && s.point_s == d.point_s {
                 for r in c.iter() {
                     println!(
-                        "  default {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %",
-                        r.fluid, r.out.period_s, r.out.errors[0].1, r.out.errors[1].1
+                        "  default {:>16}: interval {:.1} s; p95 n {:.4}, M {:.2} %, τy {:.2} %, missing {}",
+                        r.fluid,
+                        r.out.period_s,
+                        r.out.errors[0].1,
+                        r.out.errors[1].1,
+                        r.out.errors[2].1,
+                        r.out.missing
                     );
                 }
             }
