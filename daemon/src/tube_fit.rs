@@ -51,10 +51,10 @@
 //!   order, `dθ/ds = −(JᵀJ)⁻¹ Jᵀ ∂r/∂s` with `∂r/∂s` from the residuals at
 //!   ±u of each input (a refit only where ±u leaves the law's domain),
 //!   added in quadrature.
-//! - **Time** (release, 2-core VM): 9–11 µs a fit and model choice with
-//!   0.1 % noise, 4–8 steps (`cargo bench -p rheod --bench hb_peer`; it was
-//!   89–126 µs before the active set, Nielsen's update and the single
-//!   starts).
+//! - **Time** (release, 2-core VM): 8.7–11.5 µs a fit and model choice
+//!   with 0.1 % noise, 4–8 steps, 2.2–4.0 µs more with five systematic
+//!   inputs (`cargo bench -p rheod --bench hb_peer`; 89–128 µs before the
+//!   active set, Nielsen's update and the single starts).
 
 use crate::rheology::{FlowCurveSetup, StepMeans};
 use crate::stats;
@@ -806,33 +806,52 @@ const NOMINAL: Systematic = Systematic {
 };
 
 fn build_data(steps: &[StepMeans], setup: &FlowCurveSetup, s: Systematic) -> Option<Data> {
-    let tube = setup.tube;
     let mut d = Data {
-        ln_rate: Vec::new(),
-        dp_pa: Vec::new(),
-        ke_per_k_pa: Vec::new(),
-        rq: Vec::new(),
-        var_dp: Vec::new(),
-        stress_per_dp: s.tube_const * tube.diameter_m / (4.0 * tube.length_m),
-        k_prior: (
-            setup.entrance_loss_k,
-            if setup.density_kg_m3 > 0.0 {
-                (setup.entrance_loss_k_std.powi(2)
-                    + (setup.entrance_loss_k * setup.density_std_kg_m3 / setup.density_kg_m3)
-                        .powi(2))
-                .sqrt()
-            } else {
-                0.0
-            },
-        ),
-        floor_pa: setup.yield_floor_pa.max(0.0),
+        ln_rate: Vec::with_capacity(steps.len()),
+        dp_pa: Vec::with_capacity(steps.len()),
+        ke_per_k_pa: Vec::with_capacity(steps.len()),
+        rq: Vec::with_capacity(steps.len()),
+        var_dp: Vec::with_capacity(steps.len()),
+        stress_per_dp: 0.0,
+        k_prior: (0.0, 0.0),
+        floor_pa: 0.0,
         noise_known: setup.noise_known,
     };
+    build_data_into(steps, setup, s, &mut d).then_some(d)
+}
+
+/// [`build_data`] into `d`, reusing its buffers (the type-B evaluations
+/// rebuild the data ten times); `false` where `build_data` gives `None`.
+fn build_data_into(
+    steps: &[StepMeans],
+    setup: &FlowCurveSetup,
+    s: Systematic,
+    d: &mut Data,
+) -> bool {
+    let tube = setup.tube;
+    d.ln_rate.clear();
+    d.dp_pa.clear();
+    d.ke_per_k_pa.clear();
+    d.rq.clear();
+    d.var_dp.clear();
+    d.stress_per_dp = s.tube_const * tube.diameter_m / (4.0 * tube.length_m);
+    d.k_prior = (
+        setup.entrance_loss_k,
+        if setup.density_kg_m3 > 0.0 {
+            (setup.entrance_loss_k_std.powi(2)
+                + (setup.entrance_loss_k * setup.density_std_kg_m3 / setup.density_kg_m3).powi(2))
+            .sqrt()
+        } else {
+            0.0
+        },
+    );
+    d.floor_pa = setup.yield_floor_pa.max(0.0);
+    d.noise_known = setup.noise_known;
     for st in steps {
         let q = (st.flow_m3_s + s.q_zero) * s.q_gain;
         let dp = (st.dp_pa + s.dp_zero) * s.dp_gain;
         if !(q > 0.0 && dp > 0.0 && q.is_finite() && dp.is_finite()) {
-            return None;
+            return false;
         }
         let v = tube.mean_velocity_m_s(q);
         d.ln_rate.push(tube.apparent_shear_rate_1_s(q).ln());
@@ -843,7 +862,7 @@ fn build_data(steps: &[StepMeans], setup: &FlowCurveSetup, s: Systematic) -> Opt
         d.var_dp.push(st.dp_sem_pa.powi(2).max((1e-8 * dp).powi(2)));
     }
     // The viscous part of every step must be positive at the prior `k`.
-    (d.tw_min(d.k_prior.0) > 0.0).then_some(d)
+    d.tw_min(d.k_prior.0) > 0.0
 }
 
 /// Fit every candidate model to the steps and choose one. `None` with no
@@ -984,12 +1003,13 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
     let (mut r_hi, mut r_lo) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
     let mut scratch = Vec::with_capacity(cap);
     let have_jac = residuals(&d, &chosen.params, &chosen.free, &mut r0, &mut jac);
-    let residuals_at =
+    let mut perturbed = d.clone();
+    let mut residuals_at =
         |sign: f64, u: f64, set: SetSystematic, r: &mut Vec<f64>, rows: &mut Vec<[f64; P]>| {
             let mut s = NOMINAL;
             set(&mut s, sign * u);
-            build_data(steps, setup, s)
-                .is_some_and(|dd| residuals(&dd, &chosen.params, &chosen.free, r, rows))
+            build_data_into(steps, setup, s, &mut perturbed)
+                && residuals(&perturbed, &chosen.params, &chosen.free, r, rows)
         };
     let refit = |sign: f64, u: f64, set: SetSystematic| {
         let mut s = NOMINAL;
