@@ -663,20 +663,20 @@ fn main() {
                         .filter(chosen_over)
                         .map(|r| r.out.period_s)
                         .fold(0.0, f64::max),
-                    worst_of(c.iter().filter(chosen_over).map(|r| &r.out), &HELICAL_TARGETS),
+                    worst_of(
+                        c.iter().filter(chosen_over).map(|r| &r.out),
+                        &HELICAL_TARGETS,
+                    ),
                     i,
                 )
             })
             .collect();
         for fluid in HELICAL_YIELD_FLUIDS {
-            let best = rows
-                .iter()
-                .filter(|r| r.fluid == fluid)
-                .min_by(|a, b| {
-                    a.out
-                        .worst(&HELICAL_TARGETS)
-                        .total_cmp(&b.out.worst(&HELICAL_TARGETS))
-                });
+            let best = rows.iter().filter(|r| r.fluid == fluid).min_by(|a, b| {
+                a.out
+                    .worst(&HELICAL_TARGETS)
+                    .total_cmp(&b.out.worst(&HELICAL_TARGETS))
+            });
             if let Some(r) = best {
                 println!(
                     "helical: best for {fluid}: {:?} (openings {:?}), interval {:.1} s, p95 n {:.4}, M {:.2} %, τy {:.2} %, worst p95/target {:.2}",
