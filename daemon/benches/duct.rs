@@ -5,6 +5,7 @@
 //! `cargo bench -p rheod --bench duct`
 
 mod common;
+mod svg;
 
 use rheod::duct::{self, FluxTable, SolverOptions};
 use rheod::helical_fit::{fit, FitOptions};
@@ -174,15 +175,12 @@ fn chart(rows: &[Row]) -> String {
         _ => "#66a61e",
     };
     let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="12">"#
-    );
-    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    let _ = writeln!(
-        s,
-        r#"<text x="{}" y="24" font-size="15" text-anchor="middle">Duct flux F(n, α): relative error against time per evaluation</text>"#,
-        w / 2.0
+    svg::page(
+        &mut s,
+        w,
+        h,
+        12.0,
+        "Duct flux F(n, α): relative error against time per evaluation",
     );
     for k in (tx0 as i32)..=(tx1 as i32) {
         let px = x(10f64.powi(k));

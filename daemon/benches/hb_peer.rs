@@ -635,6 +635,7 @@ fn chart(pooled: &[Row]) -> String {
         &mut s,
         w,
         h,
+        11.0,
         "Herschel–Bulkley tube fit against the peer: 95th-percentile error against time per fit",
     );
     for (k, method) in charted.iter().enumerate() {

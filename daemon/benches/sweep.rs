@@ -775,7 +775,7 @@ fn chart<const K: usize>(
         .fold(0.0, f64::max)
         * 1.05;
     let mut s = String::new();
-    svg::page(&mut s, w, h, title);
+    svg::page(&mut s, w, h, 11.0, title);
     for (k, fluid) in fluids.iter().enumerate() {
         let lx = 20.0 + legend_step * k as f64;
         let _ = writeln!(

@@ -2,6 +2,9 @@
 //! panel's title with its horizontal grid of decades. Owns drawing only; the
 //! charts choose their data, scales and marks.
 
+// Each bench compiles this module on its own and uses part of it.
+#![allow(dead_code)]
+
 use std::fmt::Write as _;
 
 /// The decades `[floor(log10 lo), ceil(log10 hi)]`, at least one apart.
@@ -10,17 +13,19 @@ pub fn decades(lo: f64, hi: f64) -> (f64, f64) {
     (e0, hi.log10().ceil().max(e0 + 1.0))
 }
 
-/// The `<svg>` element opened on a white page of `w × h` with a title.
-pub fn page(s: &mut String, w: f64, h: f64, title: &str) {
+/// The `<svg>` element opened on a white page of `w × h` in `font_px`
+/// text, with a title two text heights down.
+pub fn page(s: &mut String, w: f64, h: f64, font_px: f64, title: &str) {
     let _ = writeln!(
         s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="11">"#
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" font-family="sans-serif" font-size="{font_px}">"#
     );
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
     let _ = writeln!(
         s,
-        r#"<text x="{}" y="22" font-size="15" text-anchor="middle">{title}</text>"#,
-        w / 2.0
+        r#"<text x="{}" y="{}" font-size="15" text-anchor="middle">{title}</text>"#,
+        w / 2.0,
+        2.0 * font_px
     );
 }
 
