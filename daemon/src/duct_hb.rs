@@ -439,6 +439,11 @@ pub struct HbSolverOptions {
     /// Further families at `+4` cells each are tried up to this many while
     /// the combined estimate is above half the tolerance.
     pub max_coarse_cells: usize,
+    /// Beyond `max_coarse_cells`, families are tried up to this many only
+    /// while no pair has met the tolerance (and again until one is within
+    /// half of it): the retry for the few cases whose grid scatter needs
+    /// finer grids. At most `max_coarse_cells` means no retry.
+    pub retry_max_coarse_cells: usize,
     /// Largest relative error estimate accepted.
     pub tolerance: f64,
 }
@@ -448,6 +453,7 @@ impl Default for HbSolverOptions {
         HbSolverOptions {
             coarse_cells: 8,
             max_coarse_cells: 20,
+            retry_max_coarse_cells: 20,
             tolerance: 1e-4,
         }
     }
@@ -504,7 +510,7 @@ pub fn flux_hb(
         alpha,
         yield_number,
     };
-    adaptive_flux(case, opts, None).map(|(e, _)| e)
+    adaptive_flux(case, opts, None).map(|(e, _, _)| e)
 }
 
 /// Nested-grid solves on two or more grid families until two consecutive
@@ -517,12 +523,14 @@ pub fn flux_hb(
 /// family (`c + 4` cells, not nested with the first) exposes it: the error
 /// estimate is the larger of the two families' own estimates and their
 /// disagreement. Families are tried at `c`, `c + 4`, … up to
-/// `max_coarse_cells`.
+/// `max_coarse_cells`. Returns the estimate, the base-grid solution of the
+/// first family (a warm start for a neighbour) and the coarse cell count of
+/// the first family of the pair the estimate came from.
 fn adaptive_flux(
     case: Case,
     opts: HbSolverOptions,
     warm: Option<&[f64]>,
-) -> Result<(HbFluxEstimate, Vec<f64>), DuctHbError> {
+) -> Result<(HbFluxEstimate, Vec<f64>, usize), DuctHbError> {
     let mut cells = opts.coarse_cells.max(2).next_multiple_of(2);
     // A warm start from a neighbour too far away can stall the first Newton
     // stages; the cold start with full continuation cannot.
@@ -533,9 +541,18 @@ fn adaptive_flux(
         other => other?,
     };
     let mut best: Option<HbFluxEstimate> = None;
-    while cells + 4 <= opts.max_coarse_cells.max(opts.coarse_cells + 4) {
+    let mut best_cells = cells;
+    let mut best_base = Vec::new();
+    loop {
+        let first_range = cells + 4 <= opts.max_coarse_cells.max(opts.coarse_cells + 4);
+        let met = best.is_some_and(|b| b.rel_error <= opts.tolerance);
+        let retry = cells + 4 <= opts.retry_max_coarse_cells && !met;
+        if !(first_range || retry) {
+            break;
+        }
         cells += 4;
         let (est, b) = flux_unchecked(case, cells, None)?;
+        let prev_base = std::mem::replace(&mut base, b);
         let spread = ((est.flux - prev.flux) / est.flux).abs();
         let rel_error = est.rel_error.max(prev.rel_error).max(spread);
         // `!(a > b)` so that NaN is never taken as better.
@@ -552,7 +569,8 @@ fn adaptive_flux(
         };
         if better {
             best = Some(combined);
-            base = b;
+            best_cells = cells - 4;
+            best_base = prev_base;
         }
         if rel_error <= 0.5 * opts.tolerance {
             break;
@@ -560,7 +578,7 @@ fn adaptive_flux(
         prev = est;
     }
     match best {
-        Some(est) if est.rel_error <= opts.tolerance => Ok((est, base)),
+        Some(est) if est.rel_error <= opts.tolerance => Ok((est, best_base, best_cells)),
         Some(est) => Err(DuctHbError::NotAccurate {
             estimate: est.rel_error,
             grid: est.grid_error,
@@ -717,6 +735,7 @@ fn table_options() -> HbSolverOptions {
     HbSolverOptions {
         coarse_cells: 10,
         max_coarse_cells: 22,
+        retry_max_coarse_cells: 38,
         tolerance: 1e-4,
     }
 }
@@ -795,6 +814,10 @@ impl HbFluxTable {
             for i in is {
                 let n = n_from_unit(xs[i]);
                 let mut warm: Option<Vec<f64>> = None;
+                // The grid scatter grows with Y: each node's search for two
+                // agreeing families starts at the pair its lower-Y
+                // neighbour ended on (the estimate is the same test).
+                let mut start = opts.coarse_cells;
                 for j in (0..ky).rev() {
                     let t = 0.5 * TABLE_YIELD_FRACTION * (us[j] + 1.0);
                     let case = Case {
@@ -802,7 +825,12 @@ impl HbFluxTable {
                         alpha,
                         yield_number: t * critical,
                     };
-                    let (est, base) = adaptive_flux(case, opts, warm.as_deref())?;
+                    let node_opts = HbSolverOptions {
+                        coarse_cells: start,
+                        ..opts
+                    };
+                    let (est, base, cells) = adaptive_flux(case, node_opts, warm.as_deref())?;
+                    start = cells;
                     let value =
                         (est.flux / slot_flux(n, alpha)).ln() - (1.0 + 1.0 / n) * (1.0 - t).ln();
                     out.push((i, j, value, est.rel_error));
@@ -1063,6 +1091,7 @@ mod tests {
         HbSolverOptions {
             coarse_cells: 8,
             max_coarse_cells: 12,
+            retry_max_coarse_cells: 12,
             tolerance: 1e-3,
         }
     }
@@ -1174,6 +1203,7 @@ mod tests {
         let tight = HbSolverOptions {
             coarse_cells: 4,
             max_coarse_cells: 8,
+            retry_max_coarse_cells: 8,
             tolerance: 1e-9,
         };
         assert!(matches!(
@@ -1205,6 +1235,7 @@ mod tests {
         let opts = HbSolverOptions {
             coarse_cells: 4,
             max_coarse_cells: 8,
+            retry_max_coarse_cells: 8,
             tolerance: 2e-2,
         };
         let table = HbFluxTable::build_with(alpha, opts).unwrap();
@@ -1228,6 +1259,38 @@ mod tests {
             table.flux(TABLE_N_MIN, 0.0).is_ok()
                 && table.flux(TABLE_N_MAX, table.yield_max()).is_ok()
         );
+    }
+
+    /// The helical station's default channel, 2 × 8 mm (`α = 0.25`): the
+    /// table builds with every node within `1e-4` (before the retry with
+    /// finer grids a node at `n ≈ 1.17`, `Y = 0.51 Y_c` missed it at
+    /// 3.4e-4 and the table was refused), and matches fresh solves off the
+    /// nodes, among them the hard corner of large `n` and `Y`. The slowest
+    /// test here (about a minute at opt-level 1 on 2 cores), so one test.
+    #[test]
+    fn default_aspect_ratio_table_builds_and_matches_fresh_solves() {
+        let alpha = 0.25;
+        let table = table(alpha).unwrap();
+        eprintln!(
+            "α = {alpha}: node error {:.2e}, tail {:.1e}",
+            table.node_error, table.tail
+        );
+        assert!(table.node_error <= 1e-4, "{}", table.node_error);
+        assert!(table.tail < 1e-4, "{}", table.tail);
+        let yc = critical_yield_number(alpha);
+        let mut worst: f64 = 0.0;
+        for (n, r) in [(0.33, 0.45), (0.6, 0.2), (0.9, 0.4), (1.1, 0.55)] {
+            let y = r * yc;
+            let e = flux_hb(n, alpha, y, table_options()).unwrap();
+            let got = table.flux(n, y).unwrap();
+            let err = (got / e.flux - 1.0).abs();
+            worst = worst.max(err);
+            eprintln!(
+                "n = {n}, Y/Y_c = {r}: table {got:.8e}, solve {:.8e} (est {:.1e}), diff {err:.1e}",
+                e.flux, e.rel_error
+            );
+        }
+        assert!(worst < 1e-4, "worst relative difference {worst:.1e}");
     }
 
     /// The slow one: about 20 s on 2 cores, release or opt-level 1 (the

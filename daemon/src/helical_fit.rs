@@ -1251,6 +1251,7 @@ mod tests {
             let opts = duct_hb::HbSolverOptions {
                 coarse_cells: 4,
                 max_coarse_cells: 8,
+                retry_max_coarse_cells: 8,
                 tolerance: 2e-2,
             };
             HbFluxTable::build_with(0.5, opts).unwrap()
