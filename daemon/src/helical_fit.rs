@@ -366,46 +366,55 @@ impl<'a> YieldData<'a> {
         self.table.yield_max() * self.gh.iter().copied().fold(f64::INFINITY, f64::min)
     }
 
-    /// Sum of squared residuals at `p` (the first `k` parameters free), and
-    /// with `normal` the Gauss–Newton normal equations `JᵀJ`, `Jᵀr`. Each
-    /// residual is divided by its point's slope `∂ ln Q/∂ ln G`: computed at
-    /// `p` into `slopes` (`fixed == false`), or taken from `slopes` as they
-    /// are (`fixed == true`, the trial steps of one iteration: then the
-    /// Jacobian is exact for the objective the step is judged by).
+    /// One pass over the points at `p` (the first `k` parameters free).
+    ///
+    /// Each residual is the `ln Q` misfit divided by its point's slope
+    /// `∂ ln Q/∂ ln G`. Returns two sums of squares: with the slopes `held`
+    /// (those of the current iterate: the objective a trial step is judged
+    /// by, for which the Jacobian is exact), and with the slopes at `p`
+    /// itself, which go into `fresh` together with the Gauss–Newton normal
+    /// equations `JᵀJ` (`a`) and `Jᵀr` (`g`) on them. One table evaluation
+    /// per point serves both, so an accepted trial step needs no second pass
+    /// for the next iteration. Without `held` the first sum is the second.
     fn pass(
         &self,
         p: [f64; 3],
         k: usize,
-        slopes: &mut [f64],
-        fixed: bool,
-        mut normal: Option<(&mut [[f64; 3]; 3], &mut [f64; 3])>,
-    ) -> Result<f64, DuctHbError> {
+        held: Option<&[f64]>,
+        fresh: &mut [f64],
+        a: &mut [[f64; 3]; 3],
+        g: &mut [f64; 3],
+    ) -> Result<(f64, f64), DuctHbError> {
         let [tau, ln_m, n] = p;
         let at = self.table.at_n(n)?;
-        let mut ssr = 0.0;
-        for (((&x, &y), &gh), slope) in self.x.iter().zip(&self.y).zip(&self.gh).zip(slopes) {
+        *a = [[0.0; 3]; 3];
+        *g = [0.0; 3];
+        let (mut ssr_held, mut ssr) = (0.0, 0.0);
+        for (i, ((&x, &y), &gh)) in self.x.iter().zip(&self.y).zip(&self.gh).enumerate() {
             let yn = tau / gh;
             let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
             let u = y + self.ln_h - ln_m;
+            let misfit = u / n + ln_f - x;
             // ln Q misfit at the measured G, over ∂ ln Q/∂ ln G (> 1/n, as
             // ∂ ln F/∂Y < 0): the ln G residual to first order.
-            if !fixed {
-                *slope = 1.0 / n - yn * d_y;
-            }
-            let w = 1.0 / *slope;
-            let r = (u / n + ln_f - x) * w;
+            let slope = 1.0 / n - yn * d_y;
+            fresh[i] = slope;
+            let w = 1.0 / slope;
+            let r = misfit * w;
             ssr += r * r;
-            if let Some((a, g)) = normal.as_mut() {
-                let j = [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w];
-                for (r1, j1) in j.iter().enumerate().take(k) {
-                    g[r1] += j1 * r;
-                    for (c1, j2) in j.iter().enumerate().take(k) {
-                        a[r1][c1] += j1 * j2;
-                    }
+            if let Some(h) = held {
+                let rh = misfit * (1.0 / h[i]);
+                ssr_held += rh * rh;
+            }
+            let j = [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w];
+            for (r1, j1) in j.iter().enumerate().take(k) {
+                g[r1] += j1 * r;
+                for (c1, j2) in j.iter().enumerate().take(k) {
+                    a[r1][c1] += j1 * j2;
                 }
             }
         }
-        Ok(ssr)
+        Ok((if held.is_some() { ssr_held } else { ssr }, ssr))
     }
 }
 
@@ -475,14 +484,17 @@ fn yield_lm(
         ]
     };
     let mut p = clamp(start);
+    // Slopes, sum of squares and normal equations at p, always kept for the
+    // current iterate; the trial steps are judged with these slopes held
+    // (iteratively reweighted least squares).
     let mut slopes = vec![0.0; d.x.len()];
+    let mut trial_slopes = vec![0.0; d.x.len()];
+    let (mut a, mut g) = ([[0.0; 3]; 3], [0.0; 3]);
+    let (_, mut ssr) = d.pass(p, k, None, &mut slopes, &mut a, &mut g)?;
+    let (mut trial_a, mut trial_g) = ([[0.0; 3]; 3], [0.0; 3]);
     let mut lambda = 1e-3;
     let mut converged = false;
     for _ in 0..max_iterations {
-        // Slopes and normal equations at p; the trial steps are judged with
-        // these slopes held (iteratively reweighted least squares).
-        let (mut a, mut g) = ([[0.0; 3]; 3], [0.0; 3]);
-        let ssr = d.pass(p, k, &mut slopes, false, Some((&mut a, &mut g)))?;
         let mut accepted = false;
         for _ in 0..12 {
             let mut b = a;
@@ -496,18 +508,17 @@ fn yield_lm(
             // Active set: a parameter on its bound whose step points out of
             // the box is held there and the rest solved without it (a
             // clipped step alone only creeps along the bound).
-            let held: Vec<usize> = (0..k)
-                .filter(|&i| {
-                    (i == 0 && p[0] <= 0.0 && step[0] < 0.0)
+            let held: [bool; 3] = std::array::from_fn(|i| {
+                i < k
+                    && ((i == 0 && p[0] <= 0.0 && step[0] < 0.0)
                         || (i == 0 && p[0] >= tau_max && step[0] > 0.0)
                         || (i == 2 && p[2] <= duct_hb::TABLE_N_MIN && step[2] < 0.0)
-                        || (i == 2 && p[2] >= duct_hb::TABLE_N_MAX && step[2] > 0.0)
-                })
-                .collect();
-            if !held.is_empty() {
+                        || (i == 2 && p[2] >= duct_hb::TABLE_N_MAX && step[2] > 0.0))
+            });
+            if held.iter().any(|&h| h) {
                 let mut bh = b;
                 let mut rhs = [-g[0], -g[1], -g[2]];
-                for &i in &held {
+                for i in (0..3).filter(|&i| held[i]) {
                     bh[i] = [0.0; 3];
                     for row in &mut bh {
                         row[i] = 0.0;
@@ -524,13 +535,24 @@ fn yield_lm(
                 }
             }
             let trial = clamp([p[0] + step[0], p[1] + step[1], p[2] + step[2]]);
-            let ssr_new = d.pass(trial, k, &mut slopes, true, None)?;
+            let (ssr_new, ssr_fresh) = d.pass(
+                trial,
+                k,
+                Some(&slopes),
+                &mut trial_slopes,
+                &mut trial_a,
+                &mut trial_g,
+            )?;
             if ssr_new <= ssr {
                 let moved = (0..k)
                     .map(|i| (trial[i] - p[i]).abs() / p[i].abs().max(1e-3))
                     .fold(0.0, f64::max);
                 let rel = (ssr - ssr_new) / ssr.max(1e-300);
                 p = trial;
+                ssr = ssr_fresh;
+                a = trial_a;
+                g = trial_g;
+                std::mem::swap(&mut slopes, &mut trial_slopes);
                 lambda = (lambda * 0.1).max(1e-12);
                 accepted = true;
                 // Parameters to 1e-7 relative, or the sum to 1e-9: far
@@ -549,8 +571,6 @@ fn yield_lm(
             break;
         }
     }
-    let (mut a, mut g) = ([[0.0; 3]; 3], [0.0; 3]);
-    let ssr = d.pass(p, k, &mut slopes, false, Some((&mut a, &mut g)))?;
     let inverse = invert_small(a, k).unwrap_or([[f64::INFINITY; 3]; 3]);
     let on_bound = p[0] >= tau_max * (1.0 - 1e-6)
         || (k == 3 && (p[2] <= duct_hb::TABLE_N_MIN + 1e-9 || p[2] >= duct_hb::TABLE_N_MAX - 1e-9));
