@@ -66,21 +66,55 @@ pub fn normal_quantile(p: f64) -> f64 {
     }
 }
 
-/// Upper tail of the F(1, d) distribution: `P(F > f) = P(|t_d| > √f)`, by
-/// bisection on the t quantile.
+/// Upper tail of the F(1, d) distribution: `P(F > f) = P(|t_d| > √f)`, the
+/// root of `t_{1−p/2}(d) = √f` in `p ∈ [1e-12, 1/2]`.
+///
+/// Regula falsi with the Illinois modification (the function is smooth and
+/// decreasing in `p`): 6–12 quantile evaluations to a few ulps, where the
+/// bisection it replaces took 60 to the same root (results agree to
+/// rounding; a test checks them against each other). The helical fit
+/// computes four p-values per interval, so this was a third of its time.
 pub fn f1_p_value(f: f64, dof: f64) -> f64 {
     if f.is_nan() || f <= 0.0 {
         return 1.0;
     }
     let t = f.sqrt();
+    // h(p) > 0 below the root, ≤ 0 above it.
+    let h = |p: f64| student_t_quantile(1.0 - p / 2.0, dof) - t;
     let (mut lo, mut hi) = (1e-12, 0.5);
-    for _ in 0..60 {
-        let mid = 0.5 * (lo + hi);
-        // t quantile at 1 − mid/2 is decreasing in mid.
-        if student_t_quantile(1.0 - mid / 2.0, dof) > t {
-            lo = mid;
+    let (mut h_lo, mut h_hi) = (h(lo), h(hi));
+    // Outside the bracket the bisection ran to its end point.
+    if !(h_lo > 0.0) {
+        return lo;
+    }
+    if h_hi > 0.0 {
+        return hi;
+    }
+    // Which end was replaced last: −1 lo, +1 hi.
+    let mut last = 0i8;
+    for _ in 0..200 {
+        if hi - lo <= (4.0 * f64::EPSILON * hi).max(1e-19) {
+            break;
+        }
+        let mut p = hi - h_hi * (hi - lo) / (h_hi - h_lo);
+        if !(p > lo && p < hi) {
+            p = 0.5 * (lo + hi);
+        }
+        let hp = h(p);
+        if hp > 0.0 {
+            lo = p;
+            h_lo = hp;
+            if last == -1 {
+                h_hi *= 0.5;
+            }
+            last = -1;
         } else {
-            hi = mid;
+            hi = p;
+            h_hi = hp;
+            if last == 1 {
+                h_lo *= 0.5;
+            }
+            last = 1;
         }
     }
     0.5 * (lo + hi)
@@ -214,6 +248,44 @@ mod tests {
         // One and two degrees of freedom are exact (the expansion is not).
         assert!((student_t_quantile(0.975, 1.0) - 12.7062).abs() < 1e-3);
         assert!((student_t_quantile(0.975, 2.0) - 4.3027).abs() < 1e-3);
+    }
+
+    /// The bisection `f1_p_value` was until its regula falsi: 60 halvings.
+    fn f1_p_value_by_bisection(f: f64, dof: f64) -> f64 {
+        let t = f.sqrt();
+        let (mut lo, mut hi) = (1e-12, 0.5);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if student_t_quantile(1.0 - mid / 2.0, dof) > t {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        0.5 * (lo + hi)
+    }
+
+    #[test]
+    fn f1_p_value_agrees_with_the_bisection() {
+        let mut worst: f64 = 0.0;
+        for dof in [1.0, 2.0, 3.0, 5.0, 13.0, 14.0, 40.0, 200.0] {
+            for k in 0..200 {
+                let f = 10f64.powf(-3.0 + 8.0 * k as f64 / 199.0);
+                let (new, old) = (f1_p_value(f, dof), f1_p_value_by_bisection(f, dof));
+                // The quantile's argument 1 − p/2 is quantised at 2^-53, so
+                // `t_{1−p/2} − √f` is a staircase with rounding noise near the
+                // root: it changes sign several times within ~1e-14 of p, and
+                // either method may stop at any of those crossings.
+                let diff = (new - old).abs();
+                assert!(
+                    diff <= 1e-13 + 1e-12 * old,
+                    "dof {dof}, f {f}: {new:e} vs {old:e}"
+                );
+                worst = worst.max(diff);
+            }
+        }
+        eprintln!("worst absolute difference {worst:.1e}");
+        assert!(f1_p_value(0.0, 5.0) == 1.0 && f1_p_value(f64::NAN, 5.0) == 1.0);
     }
 
     #[test]
