@@ -64,10 +64,23 @@
 //! most of the vanishing of the flux at `Y_c` (it is exact for the slot,
 //! where `F ∝ (1/2 − Y)^(1+1/n)` near the critical yield number). The range
 //! is what the node solves reach `1e-4` on in seconds: beyond `n ≈ 1.2` or
-//! `0.6 Y_c` the grid scatter needs much finer grids. At `α = 0.5`: node
-//! estimates ≤ 8e-5, interpolant vs fresh solves off the nodes ≤ 2.2e-5,
-//! built in 11–15 s (release or opt-level 1, 2 cores), evaluated with both
-//! derivatives in under 0.1 µs.
+//! `0.6 Y_c` the grid scatter needs much finer grids. The node solves try
+//! families `c = 10, 14, …, 22` and, where no pair meets `1e-4`, retry up to
+//! `c = 38` (`retry_max_coarse_cells`); each node starts at the pair its
+//! lower-`Y` neighbour needed. The hard corner is `n ≳ 1`, `Y ≳ 0.5 Y_c`
+//! of slender sections: at `α = 0.25` the families up to 22 scatter by
+//! 2–5e-4 there, those from 26 to 38 agree to 3–5e-5. Measured on the
+//! 2-core Xeon VM (Debian 12, Rust 1.95; the test profile: opt-level 1,
+//! `faer` at 3, two threads):
+//!
+//! | `α` | node estimates | off-node vs fresh solves | build |
+//! |---|---|---|---|
+//! | 1 | ≤ 6.5e-5 | — | 3.7 s |
+//! | 0.5 | ≤ 8.0e-5 | ≤ 2.2e-5 | 11 s |
+//! | 0.25 (default channel) | ≤ 9.4e-5 | ≤ 6.4e-5 (4 points) | 37 s |
+//! | 0.1 | refused: 2.0e-4 at `n ≈ 1.17` even at `c = 38` | — | (48 s) |
+//!
+//! Evaluated with both derivatives in under 0.1 µs.
 
 use crate::duct_grid::{cell_operators, dot4, Grid, Pattern};
 use faer::prelude::Solve;

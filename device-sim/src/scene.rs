@@ -27,6 +27,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "helical-bingham",
         include_str!("../scenes/helical-bingham.toml"),
     ),
+    (
+        "helical-hb-default",
+        include_str!("../scenes/helical-hb-default.toml"),
+    ),
     ("water", include_str!("../scenes/water.toml")),
     ("oil", include_str!("../scenes/oil.toml")),
     (

@@ -194,6 +194,40 @@ fn a_herschel_bulkley_mud_is_fitted_with_its_yield_stress() {
     }
 }
 
+/// The default channel, 2 × 8 mm (α = 0.25), whose yield-stress table was
+/// refused before the node solves retried finer grids: the table builds,
+/// and the station's intervals then test for a yield stress and find the
+/// mud's (a few seeds; the α = 0.5 scene above carries the statistics).
+#[test]
+fn a_default_channel_station_tests_the_yield_stress() {
+    for seed in 1..=4 {
+        let mut scene = Scene::load("helical-hb-default").unwrap();
+        scene.seed = seed;
+        let mut h = harness(&scene);
+        h.build_hb_tables()
+            .expect("yield-stress table for α = 0.25");
+        let r = intervals(&mut h, 1).remove(0);
+        eprintln!(
+            "seed {seed}: {:?} τy {:?} ± {:?}, n {:?}, M {:?}, flags {:?}",
+            r.model,
+            r.yield_stress_pa,
+            r.yield_stress_std_pa,
+            r.flow_behaviour_n,
+            r.consistency_m_pa_sn,
+            r.flags
+        );
+        assert!(
+            !r.flags.iter().any(|f| f.starts_with("yield_stress")),
+            "seed {seed}: {:?}",
+            r.flags
+        );
+        assert_eq!(r.model, Some(Model::HerschelBulkley), "seed {seed}: {r:?}");
+        let tau = r.yield_stress_pa.unwrap();
+        assert!((tau - 5.0).abs() < 0.5, "seed {seed}: τy {tau}");
+        assert!((r.flow_behaviour_n.unwrap() - 0.6).abs() < 0.05);
+    }
+}
+
 #[test]
 fn a_bingham_fluid_is_reported_as_bingham() {
     let (runs, mut bingham) = (12u64, 0u64);
