@@ -76,7 +76,7 @@
 //! | `α` | node estimates | off-node vs fresh solves | build |
 //! |---|---|---|---|
 //! | 1 | ≤ 6.5e-5 | — | 3.7 s |
-//! | 0.5 | ≤ 8.0e-5 | ≤ 2.2e-5 | 11 s |
+//! | 0.5 | ≤ 8.0e-5 | ≤ 2.2e-5 (8 points) | 11–15 s |
 //! | 0.25 (default channel) | ≤ 9.4e-5 | ≤ 6.4e-5 (4 points) | 37 s |
 //! | 0.1 | refused: 2.0e-4 at `n ≈ 1.17` even at `c = 38` | — | (48 s) |
 //!

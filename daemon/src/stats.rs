@@ -84,7 +84,7 @@ pub fn f1_p_value(f: f64, dof: f64) -> f64 {
     let (mut lo, mut hi) = (1e-12, 0.5);
     let (mut h_lo, mut h_hi) = (h(lo), h(hi));
     // Outside the bracket the bisection ran to its end point.
-    if !(h_lo > 0.0) {
+    if h_lo.is_nan() || h_lo <= 0.0 {
         return lo;
     }
     if h_hi > 0.0 {
