@@ -453,7 +453,7 @@ pub struct HbSolverOptions {
     /// the combined estimate is above half the tolerance.
     pub max_coarse_cells: usize,
     /// Beyond `max_coarse_cells`, families are tried up to this many only
-    /// while no pair has met the tolerance (and again until one is within
+    /// while no pair has met the tolerance (and no longer once one is within
     /// half of it): the retry for the few cases whose grid scatter needs
     /// finer grids. At most `max_coarse_cells` means no retry.
     pub retry_max_coarse_cells: usize,
@@ -536,9 +536,10 @@ pub fn flux_hb(
 /// family (`c + 4` cells, not nested with the first) exposes it: the error
 /// estimate is the larger of the two families' own estimates and their
 /// disagreement. Families are tried at `c`, `c + 4`, … up to
-/// `max_coarse_cells`. Returns the estimate, the base-grid solution of the
-/// first family (a warm start for a neighbour) and the coarse cell count of
-/// the first family of the pair the estimate came from.
+/// `max_coarse_cells`, then up to `retry_max_coarse_cells` while no pair
+/// meets the tolerance. Returns the estimate, and for the first family of
+/// the pair it came from its base-grid solution (a warm start for a
+/// neighbour) and its coarse cell count.
 fn adaptive_flux(
     case: Case,
     opts: HbSolverOptions,
@@ -1000,7 +1001,8 @@ impl HbFluxTable {
 /// The table for `alpha`, built on first use and shared afterwards (one per
 /// aspect ratio for the life of the process). Unlike [`crate::duct::table`]
 /// a second caller for the same `alpha` waits for the first one's build
-/// instead of starting its own: the build takes 10–20 s of both cores, and
+/// instead of starting its own: the build takes 4–40 s of both cores (37 s
+/// at the default `α = 0.25`), and
 /// parallel tests (or several stations) must not multiply it. A failed build
 /// is remembered too (the build is deterministic; retrying gives the same).
 pub fn table(alpha: f64) -> Result<std::sync::Arc<HbFluxTable>, DuctHbError> {
