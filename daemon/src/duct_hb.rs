@@ -66,19 +66,26 @@
 //! is what the node solves reach `1e-4` on in seconds: beyond `n ≈ 1.2` or
 //! `0.6 Y_c` the grid scatter needs much finer grids. The node solves try
 //! families `c = 10, 14, …, 22` and, where no pair meets `1e-4`, retry up to
-//! `c = 38` (`retry_max_coarse_cells`); each node starts at the pair its
+//! `c = 50` (`retry_max_coarse_cells`); each node starts at the pair its
 //! lower-`Y` neighbour needed. The hard corner is `n ≳ 1`, `Y ≳ 0.5 Y_c`
 //! of slender sections: at `α = 0.25` the families up to 22 scatter by
-//! 2–5e-4 there, those from 26 to 38 agree to 3–5e-5. Measured on the
+//! 2–5e-4 there, those from 26 to 38 agree to 3–5e-5; `α = 0.1` needs
+//! families beyond 38. Measured on the
 //! 2-core Xeon VM (Debian 12, Rust 1.95; the test profile: opt-level 1,
 //! `faer` at 3, two threads):
 //!
 //! | `α` | node estimates | off-node vs fresh solves | build |
 //! |---|---|---|---|
 //! | 1 | ≤ 6.5e-5 | — | 3.7 s |
+//! | 0.7 | ≤ 5.0e-5 | — | 9 s |
 //! | 0.5 | ≤ 8.0e-5 | ≤ 2.2e-5 (8 points) | 11–15 s |
+//! | 0.35 | ≤ 9.9e-5 | — | 39 s |
 //! | 0.25 (default channel) | ≤ 9.4e-5 | ≤ 6.4e-5 (4 points) | 37 s |
-//! | 0.1 | refused: 2.0e-4 at `n ≈ 1.17` even at `c = 38` | — | (48 s) |
+//! | 0.2 | ≤ 7.5e-5 | — | 56 s |
+//! | 0.15 | ≤ 9.7e-5 | — | 54 s |
+//! | 0.1 | ≤ 8.9e-5 | — | 93 s |
+//!
+//! Below `α = 0.1` it is not checked.
 //!
 //! Evaluated with both derivatives in under 0.1 µs.
 
@@ -749,7 +756,7 @@ fn table_options() -> HbSolverOptions {
     HbSolverOptions {
         coarse_cells: 10,
         max_coarse_cells: 22,
-        retry_max_coarse_cells: 38,
+        retry_max_coarse_cells: 50,
         tolerance: 1e-4,
     }
 }
@@ -1001,7 +1008,7 @@ impl HbFluxTable {
 /// The table for `alpha`, built on first use and shared afterwards (one per
 /// aspect ratio for the life of the process). Unlike [`crate::duct::table`]
 /// a second caller for the same `alpha` waits for the first one's build
-/// instead of starting its own: the build takes 4–40 s of both cores (37 s
+/// instead of starting its own: the build takes 4–93 s of both cores (37 s
 /// at the default `α = 0.25`), and
 /// parallel tests (or several stations) must not multiply it. A failed build
 /// is remembered too (the build is deterministic; retrying gives the same).

@@ -7,7 +7,7 @@
 //! line. On shutdown every station is aborted to its safe state and the safe
 //! commands are sent before the loop returns.
 //!
-//! The helical stations' yield-stress tables ([`crate::duct_hb`], 4–40 s of
+//! The helical stations' yield-stress tables ([`crate::duct_hb`], 4–93 s of
 //! CPU each) are built on a background thread started with the loop, at the
 //! lowest scheduling priority so the loop keeps its latency; each table goes
 //! to the stations through a channel when it is ready. Start-up is not held
