@@ -313,12 +313,7 @@ fn run_marsh(fluid: &'static str, s: MarshSetting, seeds: u64, cycles: usize) ->
                         r.consistency_k_pa_sn
                             .map(|k| 100.0 * (k / t.consistency_k_pa_sn - 1.0)),
                         r.density_kg_m3.map(|d| 100.0 * (d / t.density_kg_m3 - 1.0)),
-                        if t.yield_stress_pa > 0.0 {
-                            r.yield_stress_pa
-                                .map(|y| 100.0 * (y / t.yield_stress_pa - 1.0))
-                        } else {
-                            Some(0.0)
-                        },
+                        yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
                     ],
                 )
             }),
@@ -406,12 +401,7 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
                         r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
                         r.consistency_m_pa_sn
                             .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
-                        if t.yield_stress_pa > 0.0 {
-                            r.yield_stress_pa
-                                .map(|y| 100.0 * (y / t.yield_stress_pa - 1.0))
-                        } else {
-                            Some(0.0)
-                        },
+                        yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
                     ],
                 )
             }),
@@ -421,6 +411,19 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         setting: s,
         fluid,
         out: tally.finish(),
+    }
+}
+
+/// The τy error (%) of a record: against the truth where the fluid has a
+/// yield stress; where it has none, a reported τy counts against the
+/// target's absolute floor of 0.3 Pa (0.3 Pa reads as the 5 % target), so a
+/// yield stress claimed for a fluid without one is seen, not hidden as 0.
+/// No τy reported for such a fluid is no error.
+fn yield_error_pct(reported_pa: Option<f64>, truth_pa: f64) -> Option<f64> {
+    if truth_pa > 0.0 {
+        reported_pa.map(|y| 100.0 * (y / truth_pa - 1.0))
+    } else {
+        Some(reported_pa.map_or(0.0, |y| 5.0 * y / 0.3))
     }
 }
 
