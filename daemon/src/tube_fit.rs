@@ -361,13 +361,23 @@ fn normal_equations(rows: &[[f64; P]], r: &[f64], idx: &[usize]) -> ([[f64; P]; 
 /// floor on `τy` does not give a Newtonian fluid an offset).
 fn project(d: &Data, th: &mut [f64; P], yield_free: bool) {
     th[I_K] = th[I_K].max(0.0);
-    th[I_N] = th[I_N].clamp(0.05, 3.0);
+    th[I_N] = th[I_N].clamp(N_RANGE.0, N_RANGE.1);
     th[I_TY] = if yield_free {
-        let top = d.tw_min(th[I_K]) * (1.0 - 1e-9);
-        th[I_TY].min(top).max(d.floor_pa)
+        th[I_TY].min(yield_ceiling(d, th[I_K])).max(d.floor_pa)
     } else {
         0.0
     };
+}
+
+/// The bounds of `n` in a fit.
+const N_RANGE: (f64, f64) = (0.05, 3.0);
+/// How far below the lowest wall stress `τy` is kept (at `τy = τ_w` the
+/// step would not flow, and the law has no logarithm).
+const YIELD_CEILING_MARGIN: f64 = 1e-9;
+
+/// The largest `τy` at kinetic-energy coefficient `k`.
+fn yield_ceiling(d: &Data, k: f64) -> f64 {
+    d.tw_min(k) * (1.0 - YIELD_CEILING_MARGIN)
 }
 
 /// One model's fit.
@@ -452,9 +462,14 @@ impl ModelFit {
 
     /// Standard deviation of a parameter from the (unscaled) covariance.
     fn std_of(&self, j: usize) -> Option<f64> {
+        self.std_in(&self.cov(), j)
+    }
+
+    /// [`ModelFit::std_of`] from its covariance already formed.
+    fn std_in(&self, cov: &[[f64; P]; P], j: usize) -> Option<f64> {
         let idx = free_index(&self.free);
         let p = idx.iter().position(|&i| i == j)?;
-        let v = self.cov()[p][p];
+        let v = cov[p][p];
         (v.is_finite() && v >= 0.0).then(|| v.sqrt())
     }
 }
@@ -464,11 +479,13 @@ impl ModelFit {
 fn at_bounds(d: &Data, th: &[f64; P], idx: &[usize]) -> ([bool; P], [bool; P]) {
     let mut lower = [false; P];
     let mut upper = [false; P];
-    let top = d.tw_min(th[I_K]) * (1.0 - 2e-9);
+    // On the ceiling within one more margin: `k` may have moved it since
+    // `τy` was projected onto it.
+    let top = yield_ceiling(d, th[I_K]) * (1.0 - YIELD_CEILING_MARGIN);
     for (p, &j) in idx.iter().enumerate() {
         (lower[p], upper[p]) = match j {
             I_K => (th[I_K] <= 0.0, false),
-            I_N => (th[I_N] <= 0.05, th[I_N] >= 3.0),
+            I_N => (th[I_N] <= N_RANGE.0, th[I_N] >= N_RANGE.1),
             I_TY => (th[I_TY] <= d.floor_pa, th[I_TY] >= top),
             _ => (false, false),
         };
@@ -942,7 +959,10 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
         };
         f.std_of(I_N).map(|s| s * scale)
     });
-    let n_resolved = chosen.model.has_n() && chosen.std_of(I_N).is_some_and(|s| s.is_finite())
+    // The chosen fit's covariance, formed once: for `n` here and the type-A
+    // part below.
+    let chosen_cov = chosen.cov();
+    let n_resolved = chosen.model.has_n() && chosen.std_in(&chosen_cov, I_N).is_some()
         || n_std_resolvable.is_some_and(|s| s <= setup.max_n_std);
     let model = (n_resolved && m >= 2).then_some(chosen.model);
     let chosen = chosen.clone();
@@ -977,7 +997,6 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
     } else {
         f64::INFINITY
     };
-    let chosen_cov = chosen.cov();
     let mut cov = [[0.0f64; P]; P];
     for (p, &jp) in idx.iter().enumerate() {
         for (q, &jq) in idx.iter().enumerate() {
