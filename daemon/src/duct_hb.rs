@@ -1299,9 +1299,18 @@ mod tests {
         );
         assert!(table.node_error <= 1e-4, "{}", table.node_error);
         assert!(table.tail < 1e-4, "{}", table.tail);
+        let worst =
+            worst_against_solves(&table, &[(0.33, 0.45), (0.6, 0.2), (0.9, 0.4), (1.1, 0.55)]);
+        assert!(worst < 1e-4, "worst relative difference {worst:.1e}");
+    }
+
+    /// The table against fresh solves at `(n, Y/Y_c)` points: the largest
+    /// relative difference (each printed).
+    fn worst_against_solves(table: &HbFluxTable, points: &[(f64, f64)]) -> f64 {
+        let alpha = table.alpha();
         let yc = critical_yield_number(alpha);
         let mut worst: f64 = 0.0;
-        for (n, r) in [(0.33, 0.45), (0.6, 0.2), (0.9, 0.4), (1.1, 0.55)] {
+        for &(n, r) in points {
             let y = r * yc;
             let e = flux_hb(n, alpha, y, table_options()).unwrap();
             let got = table.flux(n, y).unwrap();
@@ -1312,7 +1321,7 @@ mod tests {
                 e.flux, e.rel_error
             );
         }
-        assert!(worst < 1e-4, "worst relative difference {worst:.1e}");
+        worst
     }
 
     /// The slow one: about 20 s on 2 cores, release or opt-level 1 (the
@@ -1330,29 +1339,20 @@ mod tests {
             table.tail
         );
         assert!(table.node_error <= 1e-4);
-        let yc = critical_yield_number(alpha);
-        let mut worst: f64 = 0.0;
         // Off the nodes, over the whole range.
-        for (n, r) in [
-            (0.35, 0.05),
-            (0.45, 0.33),
-            (0.8, 0.12),
-            (1.1, 0.5),
-            (1.15, 0.27),
-            (0.65, 0.58),
-            (1.0, 0.0),
-            (0.3, 0.6),
-        ] {
-            let y = r * yc;
-            let e = flux_hb(n, alpha, y, table_options()).unwrap();
-            let got = table.flux(n, y).unwrap();
-            let err = (got / e.flux - 1.0).abs();
-            worst = worst.max(err);
-            eprintln!(
-                "n = {n}, Y/Y_c = {r}: table {got:.8e}, solve {:.8e} (est {:.1e}), diff {err:.1e}",
-                e.flux, e.rel_error
-            );
-        }
+        let worst = worst_against_solves(
+            &table,
+            &[
+                (0.35, 0.05),
+                (0.45, 0.33),
+                (0.8, 0.12),
+                (1.1, 0.5),
+                (1.15, 0.27),
+                (0.65, 0.58),
+                (1.0, 0.0),
+                (0.3, 0.6),
+            ],
+        );
         eprintln!("worst relative difference table vs solves: {worst:.1e}");
         assert!(worst < 1e-4);
         let t = std::time::Instant::now();
