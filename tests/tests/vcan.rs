@@ -625,6 +625,75 @@ fn four_stations_start_up_time_and_peak_rss() {
 /// `ip link set vcan0 down` mid-fill: rheod says the bus is gone and trips
 /// to the safe state, device-sim's nodes fall back to safe on their own;
 /// `ip link set vcan0 up`: a clean next cycle, without restarting anything.
+/// `ip link set IF up|down` (needs root).
+fn ip_link_set(ifname: &str, state: &str) {
+    let st = Command::new("ip")
+        .args(["link", "set", ifname, state])
+        .status()
+        .expect("ip");
+    assert!(st.success(), "ip link set {ifname} {state} (needs root)");
+}
+
+/// Sets the interface up again when dropped, so that a test that fails
+/// while it is down does not fail every test after it.
+struct UpOnDrop(String);
+
+impl Drop for UpOnDrop {
+    fn drop(&mut self) {
+        let _ = Command::new("ip")
+            .args(["link", "set", &self.0, "up"])
+            .status();
+    }
+}
+
+/// A receiver that sends nothing hears the interface go down, and come back,
+/// without waiting for a send of its own. (The kernel reports a downed
+/// interface to a CAN socket as `EPOLLERR` alone; a wait for readable data
+/// never woke on it, so a station heard the loss only at its next command
+/// refresh, up to 1 s later, and could first trip on silent instruments.)
+/// The 30 s bound is generous: without the error wait `recv` never returns.
+#[test]
+fn a_receiver_that_sends_nothing_hears_the_interface_go_down_and_up() {
+    use transport::{BusEvent, SocketCan, Transport};
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) =
+        vcan_or_skip("a_receiver_that_sends_nothing_hears_the_interface_go_down_and_up")
+    else {
+        return;
+    };
+    let _up = UpOnDrop(ifname.clone());
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .expect("runtime");
+    rt.block_on(async {
+        let mut bus = SocketCan::open(&ifname, &[]).expect("open");
+        async fn next(bus: &mut SocketCan) -> BusEvent {
+            tokio::time::timeout(Duration::from_secs(30), bus.recv())
+                .await
+                .expect("no bus event within 30 s")
+                .expect("recv")
+        }
+        ip_link_set(&ifname, "down");
+        let t0 = Instant::now();
+        let ev = next(&mut bus).await;
+        assert!(
+            matches!(ev, BusEvent::State(s) if s.is_lost()),
+            "the first event after ip link set down: {ev:?}"
+        );
+        println!(
+            "vcan: a silent receiver heard {ifname} go down after {:?}",
+            t0.elapsed()
+        );
+        ip_link_set(&ifname, "up");
+        let ev = next(&mut bus).await;
+        assert!(
+            matches!(ev, BusEvent::State(s) if s.is_restored()),
+            "the first event after ip link set up: {ev:?}"
+        );
+    });
+}
+
 #[test]
 fn interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly() {
     let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
@@ -641,13 +710,8 @@ fn interface_down_mid_cycle_then_up_ends_safe_then_cycles_cleanly() {
         v["event"] == "phase" && v["to"] == "fill"
     });
     std::thread::sleep(Duration::from_secs(2));
-    let ip = |state: &str| {
-        let st = Command::new("ip")
-            .args(["link", "set", &ifname, state])
-            .status()
-            .expect("ip");
-        assert!(st.success(), "ip link set {ifname} {state} (needs root)");
-    };
+    let ip = |state: &str| ip_link_set(&ifname, state);
+    let _up = UpOnDrop(ifname.clone());
     ip("down");
     println!("vcan: ip link set {ifname} down mid-fill");
     let fault = daemon.wait_for("the bus-lost fault", Duration::from_secs(30), |v| {

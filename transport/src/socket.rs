@@ -8,15 +8,29 @@
 //!   (`ENODEV`) closes the socket and reports [`BusState::Down`]; while down,
 //!   `recv` watches `/sys/class/net/IF/flags` and, once the interface is up
 //!   and running again, reopens the socket and reports [`BusState::Up`].
+//!   A receiver that sends nothing sees the loss at once: the socket waits for
+//!   error readiness as well as for frames (the kernel reports a downed
+//!   interface as `EPOLLERR` alone, which a wait for readable data never
+//!   sees; the loss then showed only at the next send, up to the stations'
+//!   1 s command refresh later, by which time every instrument looked silent).
 
 use crate::{
     decode_error_frame, BusEvent, BusState, Filter, Transport, TransportError, TransportStats,
 };
 use protocol::{CanFrame, CanId};
-use socketcan::{EmbeddedFrame, ExtendedId, Frame, SocketOptions, StandardId};
+use socketcan::{EmbeddedFrame, ExtendedId, Frame, Socket as _, SocketOptions, StandardId};
 use std::collections::VecDeque;
 use std::io;
 use std::time::Duration;
+use tokio::io::unix::AsyncFd;
+use tokio::io::Interest;
+
+/// The raw socket under tokio's reactor, without `socketcan::tokio`'s wrapper:
+/// that one waits for readable data only and so never wakes on `EPOLLERR`.
+type Socket = AsyncFd<socketcan::CanSocket>;
+
+/// What a receive waits for: a frame, or the socket's error (`ENETDOWN`).
+const RECV_READY: Interest = Interest::READABLE.add(Interest::ERROR);
 
 /// `IFF_UP`: administratively up.
 const IFF_UP: u32 = 0x1;
@@ -107,7 +121,7 @@ pub fn interface_is_up(ifname: &str) -> Option<bool> {
 pub struct SocketCan {
     ifname: String,
     filters: Vec<Filter>,
-    socket: Option<socketcan::tokio::CanSocket>,
+    socket: Option<Socket>,
     pending: VecDeque<BusEvent>,
     retry: RetryPolicy,
     poll_down: Duration,
@@ -173,13 +187,14 @@ impl SocketCan {
         &self.ifname
     }
 
-    fn open_socket(&self) -> Result<socketcan::tokio::CanSocket, TransportError> {
-        let sock = socketcan::tokio::CanSocket::open(&self.ifname).map_err(|source| {
+    fn open_socket(&self) -> Result<Socket, TransportError> {
+        let sock = socketcan::CanSocket::open(&self.ifname).map_err(|source| {
             TransportError::NoInterface {
                 interface: self.ifname.clone(),
                 source,
             }
         })?;
+        sock.set_nonblocking(true)?;
         // Standard-id data frames only: the EFF and RTR flags must be clear.
         let flags = libc::CAN_EFF_FLAG | libc::CAN_RTR_FLAG;
         let kernel: Vec<socketcan::CanFilter> = self
@@ -190,7 +205,11 @@ impl SocketCan {
         sock.set_filters(&kernel)?;
         sock.set_error_filter_accept_all()?;
         sock.set_recv_timestamp(true)?;
-        Ok(sock)
+        // SAFETY: `register` needs the fd valid and the same for the
+        // `AsyncFd`'s life. `socketcan::CanSocket` owns its fd (a `socket2::Socket`,
+        // closed only on drop) and `as_raw_fd` returns that one; the socket
+        // moves into the `AsyncFd` and nothing else holds or closes it.
+        Ok(unsafe { AsyncFd::register(sock) }.map_err(io::Error::from)?)
     }
 
     fn go_down(&mut self, why: &io::Error) {
@@ -275,7 +294,10 @@ impl Transport for SocketCan {
                         }
                     }
                 }
-                Some(sock) => match sock.read_frame_with_timestamp().await {
+                Some(sock) => match sock
+                    .async_io(RECV_READY, |s| s.read_frame_with_timestamp())
+                    .await
+                {
                     Ok((f, at)) => {
                         if let Some(ev) = self.handle_socket_frame(f, at) {
                             return Ok(ev);
@@ -302,7 +324,7 @@ impl Transport for SocketCan {
                 "frame not representable",
             )));
         };
-        let (result, retries) = self.retry.run(|| sock.try_write_frame(raw)).await;
+        let (result, retries) = self.retry.run(|| sock.get_ref().write_frame(&raw)).await;
         if retries > 0 {
             self.stats.tx_retried += 1;
         }
