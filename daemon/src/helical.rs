@@ -11,6 +11,12 @@
 //! `point_s`. After the last opening (or at the interval timeout) the points
 //! are fitted ([`crate::helical_fit`]) and one [`IntervalRecord`] goes out.
 //!
+//! The sweep adapts to the mud ([`SweepPlan`]): after an interval whose
+//! chosen model has a yield stress, the next ones sweep
+//! `yield_sweep_openings_pct` with `yield_point_s` points (lower openings,
+//! longer points) until an interval's model has none. Each record names its
+//! plan.
+//!
 //! Interlocks in every phase: a gauge above `pressure_max_pa`, a silent
 //! instrument (data or heartbeat), valve 8 not reaching its opening. Each
 //! opens valve 8 fully (no pressure builds against a closed outlet) and
@@ -20,7 +26,7 @@ use crate::duct::{self, DuctError, FluxTable};
 use crate::duct_hb::HbFluxTable;
 use crate::helical_fit::{self, Channel, FitOptions, Point};
 use crate::record::{
-    FaultRecord, Interlock, IntervalPoint, IntervalRecord, PhaseChange, PhaseName,
+    FaultRecord, Interlock, IntervalPoint, IntervalRecord, PhaseChange, PhaseName, SweepPlan,
 };
 use crate::station::{transmit, BusLink, OperatorCommand, Output, Watch};
 use crate::steady::{Stats, SteadyWindow};
@@ -58,7 +64,15 @@ pub struct HelicalConfig {
     pub point_s: f64,
     /// Points per opening.
     pub points_per_step: usize,
-    /// An opening that is not steady after this long is skipped.
+    /// Valve 8 openings of the sweep after an interval found a yield stress
+    /// ([`SweepPlan::YieldStress`]); empty: the sweep never changes.
+    pub yield_sweep_openings_pct: Vec<f64>,
+    /// Length of one point's averaging window in that sweep.
+    pub yield_point_s: f64,
+    /// `interval_timeout_s` for that sweep.
+    pub yield_interval_timeout_s: f64,
+    /// An opening whose flow is not steady after this long is skipped (the
+    /// points' own averaging time not counted).
     pub step_timeout_s: f64,
     /// Limit on gauges 2, 5, 7.
     pub pressure_max_pa: f64,
@@ -101,6 +115,13 @@ impl Default for HelicalConfig {
             steady_rel_tol: 3e-3,
             point_s: 2.0,
             points_per_step: 2,
+            // Eight openings spaced linearly down to 2 %, 12 s points: on the
+            // yield-stress mud of the sweep the shortest of those tried that
+            // meets the targets with their headroom (README, "helical
+            // channel on a yield-stress mud").
+            yield_sweep_openings_pct: vec![100.0, 86.0, 72.0, 58.0, 44.0, 30.0, 16.0, 2.0],
+            yield_point_s: 12.0,
+            yield_interval_timeout_s: 400.0,
             step_timeout_s: 20.0,
             pressure_max_pa: 500e3,
             data_timeout_s: 1.0,
@@ -162,6 +183,8 @@ impl HelicalConfig {
             ("steady_window_s", self.steady_window_s),
             ("steady_rel_tol", self.steady_rel_tol),
             ("point_s", self.point_s),
+            ("yield_point_s", self.yield_point_s),
+            ("yield_interval_timeout_s", self.yield_interval_timeout_s),
             ("step_timeout_s", self.step_timeout_s),
             ("pressure_max_pa", self.pressure_max_pa),
             ("data_timeout_s", self.data_timeout_s),
@@ -183,6 +206,16 @@ impl HelicalConfig {
                 .any(|o| !(*o > 0.0 && *o <= 100.0))
         {
             errs.push(bad("sweep_openings_pct", "needs openings in (0, 100] %"));
+        }
+        if self
+            .yield_sweep_openings_pct
+            .iter()
+            .any(|o| !(*o > 0.0 && *o <= 100.0))
+        {
+            errs.push(bad(
+                "yield_sweep_openings_pct",
+                "needs openings in (0, 100] % (or none: the sweep never changes)",
+            ));
         }
         if self.points_per_step == 0 {
             errs.push(bad("points_per_step", "must be at least 1"));
@@ -220,6 +253,7 @@ const REQUIRED: [Component; 5] = Component::HELICAL;
 #[derive(Debug, Clone)]
 struct Sweep {
     interval: u64,
+    plan: SweepPlan,
     started: Duration,
     step: usize,
     step_since: Duration,
@@ -264,6 +298,8 @@ pub struct HelicalStation {
     hb_table: Option<Arc<HbFluxTable>>,
     phase: Phase,
     intervals: u64,
+    /// The plan the next interval sweeps.
+    next_plan: SweepPlan,
     watches: [Watch; 5],
     p2: Option<f64>,
     p5: Option<f64>,
@@ -298,6 +334,7 @@ impl HelicalStation {
             hb_table: None,
             phase: Phase::Idle { start_at: None },
             intervals: 0,
+            next_plan: SweepPlan::Default,
             watches: [Watch::new(now); 5],
             p2: None,
             p5: None,
@@ -457,8 +494,8 @@ impl HelicalStation {
         match &self.phase {
             Phase::Idle { start_at: Some(s) } => t = t.min(*s),
             Phase::Sweep(s) => {
-                t = t.min(s.started + Duration::from_secs_f64(self.cfg.interval_timeout_s));
-                t = t.min(s.step_since + Duration::from_secs_f64(self.cfg.step_timeout_s));
+                t = t.min(s.started + self.interval_timeout(s.plan));
+                t = t.min(self.step_deadline(s));
             }
             _ => {}
         }
@@ -472,6 +509,8 @@ impl HelicalStation {
             OperatorCommand::Start => {
                 if matches!(self.phase, Phase::Idle { .. } | Phase::Faulted) {
                     self.raised.clear();
+                    // Perhaps another mud: learn it again.
+                    self.next_plan = SweepPlan::Default;
                     let at = now + Duration::from_secs_f64(self.cfg.start_delay_s);
                     if at <= now {
                         self.begin_interval(now);
@@ -505,8 +544,10 @@ impl HelicalStation {
     fn begin_interval(&mut self, now: Duration) {
         self.intervals += 1;
         let w = self.cfg.steady_window_s;
+        let plan = self.next_plan;
         let sweep = Sweep {
             interval: self.intervals,
+            plan,
             started: now,
             step: 0,
             step_since: now,
@@ -520,8 +561,41 @@ impl HelicalStation {
             lost_at_start: self.lost_frames,
         };
         self.transition(now, Phase::Sweep(Box::new(sweep)));
-        let first = self.cfg.sweep_openings_pct[0];
+        let first = self.openings(plan)[0];
         self.set_opening(now, first);
+    }
+
+    /// The openings a plan sweeps (never empty: the default's are checked
+    /// non-empty, and the yield plan is chosen only when it has openings).
+    fn openings(&self, plan: SweepPlan) -> &[f64] {
+        match plan {
+            SweepPlan::Default => &self.cfg.sweep_openings_pct,
+            SweepPlan::YieldStress => &self.cfg.yield_sweep_openings_pct,
+        }
+    }
+
+    fn point_length(&self, plan: SweepPlan) -> Duration {
+        Duration::from_secs_f64(match plan {
+            SweepPlan::Default => self.cfg.point_s,
+            SweepPlan::YieldStress => self.cfg.yield_point_s,
+        })
+    }
+
+    /// When the opening of `s` is given up as not steady: `step_timeout_s`
+    /// of waiting for steady flow, not counting the points' averaging (the
+    /// yield plan's points alone outlast it).
+    fn step_deadline(&self, s: &Sweep) -> Duration {
+        let points = s.points_in_step as u32 + u32::from(s.point.is_some());
+        s.step_since
+            + Duration::from_secs_f64(self.cfg.step_timeout_s)
+            + self.point_length(s.plan) * points
+    }
+
+    fn interval_timeout(&self, plan: SweepPlan) -> Duration {
+        Duration::from_secs_f64(match plan {
+            SweepPlan::Default => self.cfg.interval_timeout_s,
+            SweepPlan::YieldStress => self.cfg.yield_interval_timeout_s,
+        })
     }
 
     /// Timers: refresh, silent instruments, valve allowance, step and interval timeouts.
@@ -544,8 +618,8 @@ impl HelicalStation {
                 (false, false)
             }
             Phase::Sweep(s) => (
-                now >= s.started + Duration::from_secs_f64(self.cfg.interval_timeout_s),
-                now >= s.step_since + Duration::from_secs_f64(self.cfg.step_timeout_s),
+                now >= s.started + self.interval_timeout(s.plan),
+                now >= self.step_deadline(s),
             ),
             _ => (false, false),
         };
@@ -720,7 +794,10 @@ impl HelicalStation {
 
     fn evaluate(&mut self, now: Duration) {
         let rel = self.cfg.steady_rel_tol;
-        let point_s = Duration::from_secs_f64(self.cfg.point_s);
+        let Phase::Sweep(s) = &self.phase else {
+            return;
+        };
+        let point_s = self.point_length(s.plan);
         let per_step = self.cfg.points_per_step;
         let opening = self.opening_cmd_pct;
         let Phase::Sweep(s) = &mut self.phase else {
@@ -767,7 +844,11 @@ impl HelicalStation {
     }
 
     fn next_step(&mut self, now: Duration) {
-        let n_steps = self.cfg.sweep_openings_pct.len();
+        let Phase::Sweep(s) = &self.phase else {
+            return;
+        };
+        let plan = s.plan;
+        let n_steps = self.openings(plan).len();
         let Phase::Sweep(s) = &mut self.phase else {
             return;
         };
@@ -781,7 +862,8 @@ impl HelicalStation {
         if s.step >= n_steps {
             self.finish_interval(now);
         } else {
-            let o = self.cfg.sweep_openings_pct[s.step];
+            let step = s.step;
+            let o = self.openings(plan)[step];
             self.set_opening(now, o);
         }
     }
@@ -813,6 +895,16 @@ impl HelicalStation {
             self.hb_table.as_deref(),
             &opts,
         );
+        // The next interval's sweep: the yield plan while the chosen model
+        // has a yield stress; a failed fit keeps the plan.
+        if let Ok(f) = &result {
+            self.next_plan = if f.model.has_yield() && !self.cfg.yield_sweep_openings_pct.is_empty()
+            {
+                SweepPlan::YieldStress
+            } else {
+                SweepPlan::Default
+            };
+        }
         let mut flags: Vec<String> = Vec::new();
         if s.unsteady_steps > 0 {
             flags.push("step_not_steady".into());
@@ -836,6 +928,7 @@ impl HelicalStation {
                     interval: s.interval,
                     started_s: secs(s.started),
                     finished_s: secs(now),
+                    sweep_plan: s.plan,
                     model: Some(f.model),
                     flow_behaviour_n: f.n,
                     flow_behaviour_n_std: f.n_std,
@@ -864,6 +957,7 @@ impl HelicalStation {
                 interval: s.interval,
                 started_s: secs(s.started),
                 finished_s: secs(now),
+                sweep_plan: s.plan,
                 model: None,
                 flow_behaviour_n: None,
                 flow_behaviour_n_std: None,

@@ -356,6 +356,20 @@ pub struct IntervalPoint {
     pub dp2_pa: Option<f64>,
 }
 
+/// Which sweep a helical interval ran.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SweepPlan {
+    /// `sweep_openings_pct` with `point_s` points: every mud, until an
+    /// interval finds a yield stress.
+    Default,
+    /// `yield_sweep_openings_pct` with `yield_point_s` points: after an
+    /// interval whose chosen model has a yield stress, until one whose model
+    /// has none. Down to lower openings, where the yield number is largest,
+    /// and longer, since τy, n and M trade against each other there.
+    YieldStress,
+}
+
 /// The measurement of one helical-station interval.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct IntervalRecord {
@@ -367,6 +381,8 @@ pub struct IntervalRecord {
     pub started_s: f64,
     /// End (s).
     pub finished_s: f64,
+    /// The sweep this interval ran.
+    pub sweep_plan: SweepPlan,
     /// `newtonian`, `power_law`, `bingham` or `herschel_bulkley`; none when
     /// no fit could be made.
     pub model: Option<crate::tube_fit::Model>,

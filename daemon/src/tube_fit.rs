@@ -83,7 +83,8 @@ impl Model {
         Model::HerschelBulkley,
     ];
 
-    fn has_yield(self) -> bool {
+    /// Whether the law has a yield stress (Bingham, Herschel–Bulkley).
+    pub fn has_yield(self) -> bool {
         matches!(self, Model::Bingham | Model::HerschelBulkley)
     }
 

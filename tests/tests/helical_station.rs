@@ -8,7 +8,7 @@ use rheod::harness::{Event, Harness};
 use rheod::helical::HelicalStation;
 use rheod::helical_fit::Model;
 use rheod::multi::AnyStation;
-use rheod::record::{Interlock, IntervalRecord, PhaseName};
+use rheod::record::{Interlock, IntervalRecord, PhaseName, SweepPlan};
 use rheod::{OperatorCommand, StationSet};
 use std::time::Duration;
 
@@ -20,8 +20,10 @@ fn harness(scene: &Scene) -> Harness {
     h
 }
 
+/// The first `n` intervals (failing after 420 s of rig time per interval:
+/// the yield-stress sweep takes about 215 s).
 fn intervals(h: &mut Harness, n: usize) -> Vec<IntervalRecord> {
-    let end = h.now() + Duration::from_secs(120 * n as u64 + 60);
+    let end = h.now() + Duration::from_secs(420 * n as u64 + 60);
     while h.intervals().len() < n {
         assert!(h.now() < end, "faults: {:?}", h.faults());
         h.step();
@@ -301,4 +303,75 @@ fn until_the_table_is_handed_in_the_yield_stress_is_not_tested() {
     let second = &rs[1];
     assert_eq!(second.model, Some(Model::HerschelBulkley), "{second:?}");
     assert!(!second.flags.iter().any(|f| f == "yield_stress_not_tested"));
+}
+
+/// The sweep adapts to a yield-stress mud: the first interval sweeps the
+/// default plan and finds the yield stress; the next ones sweep the yield
+/// plan (its openings, down to 2 %, with its longer points) and measure the
+/// mud as well as the targets ask. A power-law mud, and a station whose yield
+/// plan is empty, stay on the default plan.
+#[test]
+fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
+    let defaults = rheod::helical::HelicalConfig::default();
+    let yield_openings = defaults.yield_sweep_openings_pct.clone();
+    let (mut worst_tau, mut worst_n) = (0.0f64, 0.0f64);
+    let (mut tau_cover, mut runs) = (0, 0);
+    for seed in 1..=6 {
+        let mut scene = Scene::load("helical-hb-mud").unwrap();
+        scene.seed = seed;
+        let mut h = harness_with_yield(&scene);
+        let rs = intervals(&mut h, 3);
+        assert_eq!(rs[0].sweep_plan, SweepPlan::Default, "seed {seed}");
+        assert_eq!(rs[0].model, Some(Model::HerschelBulkley), "seed {seed}");
+        for r in &rs[1..] {
+            assert_eq!(r.sweep_plan, SweepPlan::YieldStress, "seed {seed}: {r:?}");
+            assert_eq!(r.model, Some(Model::HerschelBulkley), "seed {seed}");
+            let swept: Vec<f64> = r.points.iter().map(|p| p.opening_pct).collect();
+            assert!(
+                swept.iter().all(|o| yield_openings.contains(o)) && swept.contains(&2.0),
+                "seed {seed}: openings {swept:?}"
+            );
+            // 12-s points: at least 8 × 2 × 12 s of averaging.
+            assert!(r.finished_s - r.started_s >= 192.0, "seed {seed}: {r:?}");
+            worst_tau = worst_tau.max((r.yield_stress_pa.unwrap() - 5.0).abs());
+            worst_n = worst_n.max((r.flow_behaviour_n.unwrap() - 0.6).abs());
+            tau_cover += usize::from(covers(r.yield_stress_ci95, 5.0));
+            runs += 1;
+        }
+    }
+    eprintln!("yield plan, {runs} intervals: worst |τy − 5| {worst_tau:.3} Pa, |n − 0.6| {worst_n:.4}, τy covered {tau_cover}");
+    // The targets (τy within 5 %, n within 0.02 at p95) hold for the worst of
+    // these; the default plan's worst over 40 seeds is 0.3 Pa and 0.03.
+    assert!(worst_tau <= 0.25, "τy: {worst_tau}");
+    assert!(worst_n <= 0.02, "n: {worst_n}");
+    assert!(
+        tau_cover + 1 >= runs,
+        "τy 95 % interval covered {tau_cover} of {runs}"
+    );
+
+    // A power-law mud on the same rig: the default plan throughout.
+    use device_sim::fluid::Rheology;
+    let mut scene = Scene::load("helical-hb-mud").unwrap();
+    scene.fluid.rheology = Rheology::PowerLaw {
+        consistency_k_pa_sn: 0.5,
+        flow_behaviour_n: 0.5,
+    };
+    let mut h = harness_with_yield(&scene);
+    for r in intervals(&mut h, 3) {
+        assert_eq!(r.sweep_plan, SweepPlan::Default, "{r:?}");
+    }
+
+    // No yield plan configured: the yield-stress mud keeps the default plan.
+    let scene = Scene::load("helical-hb-mud").unwrap();
+    let mut cfg = helical_config_for(&scene, 0);
+    cfg.yield_sweep_openings_pct.clear();
+    let st = HelicalStation::new(cfg, Duration::ZERO).unwrap();
+    let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(st))]).unwrap();
+    let mut h = Harness::with_stations(&scene, set).unwrap();
+    h.build_hb_tables().unwrap();
+    h.command(OperatorCommand::Start);
+    for r in intervals(&mut h, 3) {
+        assert_eq!(r.sweep_plan, SweepPlan::Default, "{r:?}");
+        assert_eq!(r.model, Some(Model::HerschelBulkley));
+    }
 }

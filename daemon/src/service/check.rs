@@ -237,6 +237,27 @@ mod tests {
     }
 
     #[test]
+    fn the_yield_plan_is_checked_with_its_keys() {
+        let errs = check(
+            "interface = \"vcan0\"\n[[helical]]\nname = \"h\"\nslot = 0\n\
+             yield_sweep_openings_pct = [100.0, 0.0]\nyield_point_s = -1.0\n\
+             yield_interval_timeout_s = 0.0\n",
+        )
+        .unwrap_err();
+        let keys: Vec<&str> = errs.iter().map(|e| e.key.as_str()).collect();
+        for k in [
+            "helical[0].yield_sweep_openings_pct",
+            "helical[0].yield_point_s",
+            "helical[0].yield_interval_timeout_s",
+        ] {
+            assert!(keys.contains(&k), "{k} missing from {errs:?}");
+        }
+        // No yield plan at all is allowed: the sweep never changes.
+        check("interface = \"vcan0\"\n[[helical]]\nname = \"h\"\nslot = 0\nyield_sweep_openings_pct = []\n")
+            .expect("an empty yield plan is valid");
+    }
+
+    #[test]
     fn a_nul_in_a_comment_is_a_problem_with_a_reason() {
         // Found by the `config` fuzz target: the parser's message was empty.
         let errs = check("interface = \"vcan0\"\n# a\0comment\n").unwrap_err();
