@@ -18,6 +18,11 @@
 //! `docs/sweep-marsh.svg`, `docs/sweep-helical.svg`, and prints the fastest
 //! setting that meets the accuracy targets for every fluid.
 //!
+//! The yield plan (the sweep a helical station turns to after an interval
+//! finds a yield stress) is swept apart: its point length, on two
+//! yield-stress muds, counting the intervals after the one that learned the
+//! mud (`SWEEP_ONLY=helical-yield`; `docs/sweep-helical-yield.csv`).
+//!
 //! `cargo bench -p rheod --bench sweep` (about 4 min on 2 cores);
 //! `SWEEP_SEEDS=4 cargo bench -p rheod --bench sweep` for a quick look.
 
@@ -29,6 +34,7 @@ use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth};
 use rheod::harness::Harness;
 use rheod::helical::{HelicalConfig, HelicalStation};
 use rheod::multi::{AnyStation, StationSet};
+use rheod::record::SweepPlan;
 use rheod::step_plan::StepSource;
 use rheod::{OperatorCommand, StationConfig};
 use std::fmt::Write as _;
@@ -83,6 +89,11 @@ const MARSH_FLUIDS: [&str; 6] = [
 /// The helical fluids with a yield stress: swept and charted, not used to
 /// choose the default (see `main`).
 const HELICAL_YIELD_FLUIDS: [&str; 1] = ["helical-hb-mud"];
+/// The yield-stress muds the yield plan is swept on: the sweep's channel
+/// (α 0.5) and the default one (α 0.25).
+const HELICAL_YIELD_PLAN_FLUIDS: [&str; 2] = ["helical-hb-mud", "helical-hb-default"];
+/// The yield plan's point lengths swept (its openings the default's).
+const YIELD_POINT_S: [f64; 3] = [4.0, 8.0, 12.0];
 const HELICAL_FLUIDS: [&str; 4] = [
     "helical-oil",
     "helical-mud",
@@ -359,11 +370,92 @@ fn openings(s: &HelicalSetting) -> Vec<f64> {
     raw.into_iter().map(|p| (p * 10.0).round() / 10.0).collect()
 }
 
+/// The config of a grid setting: the default plan alone (the yield plan
+/// off), so that every interval of every fluid measures the setting.
 fn helical_config(scene: &Scene, s: &HelicalSetting) -> HelicalConfig {
     let mut cfg = helical_config_for(scene, 0);
     cfg.sweep_openings_pct = openings(s);
     cfg.point_s = s.point_s;
+    cfg.yield_sweep_openings_pct.clear();
     cfg
+}
+
+/// One row of the yield-plan CSV.
+struct YieldRow {
+    point_s: f64,
+    fluid: &'static str,
+    /// Seeds whose first (default-plan) interval found the yield stress, so
+    /// that the second swept the yield plan.
+    switched: u64,
+    out: Outcome<3>,
+}
+
+/// A yield-stress mud with the default config but `yield_point_s`: the first
+/// interval sweeps the default plan and learns the mud; the errors are those
+/// of the `placed` yield-plan intervals after it (as the Marsh sweep counts
+/// the placed cycles, not the survey).
+fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usize) -> YieldRow {
+    let d = HelicalConfig::default();
+    let mut tally = Tally::new();
+    let mut switched = 0;
+    for seed in 0..seeds {
+        let scene = helical_scene(fluid, 2000 + seed);
+        let mut cfg = helical_config_for(&scene, 0);
+        cfg.sweep_openings_pct = d.sweep_openings_pct.clone();
+        cfg.point_s = d.point_s;
+        cfg.yield_sweep_openings_pct = d.yield_sweep_openings_pct.clone();
+        cfg.yield_point_s = point_s;
+        let station = HelicalStation::new(cfg, Duration::ZERO).expect("valid sweep config");
+        let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
+            .expect("one station");
+        let mut h = Harness::with_stations(&scene, set).expect("harness");
+        h.build_hb_tables()
+            .expect("the yield-stress table of a swept channel");
+        h.command(OperatorCommand::Start);
+        let limit = Duration::from_secs(600 * (placed as u64 + 2));
+        let on_plan = |h: &Harness| {
+            h.intervals()
+                .iter()
+                .filter(|r| r.sweep_plan == SweepPlan::YieldStress)
+                .count()
+        };
+        while on_plan(&h) < placed && h.now() < limit {
+            h.step();
+        }
+        let rs = h.intervals();
+        if rs
+            .get(1)
+            .is_some_and(|r| r.sweep_plan == SweepPlan::YieldStress)
+        {
+            switched += 1;
+        }
+        let t = helical_truth(&scene.fluid, 511.0);
+        let placed_rs: Vec<_> = rs
+            .iter()
+            .filter(|r| r.sweep_plan == SweepPlan::YieldStress)
+            .take(placed)
+            .collect();
+        tally.seed(
+            placed,
+            placed_rs.iter().map(|r| {
+                (
+                    r.finished_s,
+                    [
+                        r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+                        r.consistency_m_pa_sn
+                            .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
+                        yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
+                    ],
+                )
+            }),
+        );
+    }
+    YieldRow {
+        point_s,
+        fluid,
+        switched,
+        out: tally.finish(),
+    }
 }
 
 /// One row of the helical CSV: n, M %, τy %.
@@ -740,6 +832,82 @@ fn main() {
                     );
                 }
             }
+        }
+    }
+    if only.is_empty() || only == "helical" || only == "helical-yield" {
+        let placed = 5;
+        let mut jobs = Vec::new();
+        for &point_s in &YIELD_POINT_S {
+            for fluid in HELICAL_YIELD_PLAN_FLUIDS {
+                jobs.push((fluid, point_s));
+            }
+        }
+        let rows = parallel(&jobs, |&(fluid, p)| {
+            run_helical_yield(fluid, p, seeds, placed)
+        });
+        let d = HelicalConfig::default();
+        let o: Vec<String> = d
+            .yield_sweep_openings_pct
+            .iter()
+            .map(|p| format!("{p:.1}"))
+            .collect();
+        let mut csv = String::from(
+            "yield_openings_pct,yield_point_s,fluid,switched,seeds,period_s,measured,missing,\
+             n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct,\
+             yield_err_median_pct,yield_err_p95_pct\n",
+        );
+        println!(
+            "helical yield plan (openings {:?}): {} point lengths x {} muds x {seeds} seeds x {placed} placed intervals",
+            d.yield_sweep_openings_pct,
+            YIELD_POINT_S.len(),
+            HELICAL_YIELD_PLAN_FLUIDS.len()
+        );
+        for r in &rows {
+            let _ = write!(
+                csv,
+                "{},{},{},{},{seeds},{:.1},{},{}",
+                o.join(" "),
+                r.point_s,
+                r.fluid,
+                r.switched,
+                r.out.period_s,
+                r.out.measured,
+                r.out.missing
+            );
+            r.out.csv_errors(&mut csv);
+            println!(
+                "  {:>18}, {:>4} s points: switched {}/{seeds}, interval {:.1} s; p95 n {:.4}, M {:.2} %, τy {:.2} %, worst p95/target {:.2}, missing {}",
+                r.fluid,
+                r.point_s,
+                r.switched,
+                r.out.period_s,
+                r.out.errors[0].1,
+                r.out.errors[1].1,
+                r.out.errors[2].1,
+                r.out.worst(&HELICAL_TARGETS),
+                r.out.missing
+            );
+        }
+        std::fs::write(docs.join("sweep-helical-yield.csv"), csv)
+            .expect("write docs/sweep-helical-yield.csv");
+        let cands: Vec<(f64, f64, usize)> = YIELD_POINT_S
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let of_p = || rows.iter().filter(move |r| r.point_s == p);
+                (
+                    of_p().map(|r| r.out.period_s).fold(0.0, f64::max),
+                    worst_of(of_p().map(|r| &r.out), &HELICAL_TARGETS),
+                    i,
+                )
+            })
+            .collect();
+        match recommend(&cands) {
+            Some((p, w, i)) => println!(
+                "helical yield plan: recommended {} s points, interval {p:.1} s, worst p95/target {w:.2} (the default is {} s)",
+                YIELD_POINT_S[i], d.yield_point_s
+            ),
+            None => println!("helical yield plan: no point length within {HEADROOM} of every target"),
         }
     }
     println!("sweep took {:.0} s", t0.elapsed().as_secs_f64());
