@@ -418,6 +418,59 @@ impl<'a> YieldData<'a> {
     }
 }
 
+impl YieldData<'_> {
+    /// The parameter variances at `p` by the heteroscedasticity-consistent
+    /// sandwich estimator HC3 (MacKinnon & White 1985):
+    /// `(JᵀJ)⁻¹ Σ (rᵢ/(1 − hᵢᵢ))² jᵢ jᵢᵀ (JᵀJ)⁻¹`, `hᵢᵢ = jᵢᵀ (JᵀJ)⁻¹ jᵢ`.
+    /// The classic `s² (JᵀJ)⁻¹` assumes the same noise at every point; the
+    /// lowest flows, which carry τy, are the noisiest (the flow meter's
+    /// absolute noise), and there the classic one understated u(τy) by
+    /// about 1.5× (z RMS 1.5–1.8 on the yield plan).
+    fn hc3_variances(
+        &self,
+        p: [f64; 3],
+        k: usize,
+        inverse: &[[f64; 3]; 3],
+    ) -> Result<[f64; 3], DuctHbError> {
+        let [tau, ln_m, n] = p;
+        let at = self.table.at_n(n)?;
+        let mut meat = [[0.0; 3]; 3];
+        for ((&x, &y), &gh) in self.x.iter().zip(&self.y).zip(&self.gh) {
+            let yn = tau / gh;
+            let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
+            let u = y + self.ln_h - ln_m;
+            let w = 1.0 / (1.0 / n - yn * d_y);
+            let r = (u / n + ln_f - x) * w;
+            let j = [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w];
+            let mut lev = 0.0;
+            for (a, ja) in j.iter().enumerate().take(k) {
+                for (b, jb) in j.iter().enumerate().take(k) {
+                    lev += ja * inverse[a][b] * jb;
+                }
+            }
+            // A point with leverage 1 fixes its own residual: no information
+            // on the noise there (held off the division by zero).
+            let e = r / (1.0 - lev).max(0.05);
+            for a in 0..k {
+                for b in 0..k {
+                    meat[a][b] += e * e * j[a] * j[b];
+                }
+            }
+        }
+        let mut var = [0.0; 3];
+        for (i, v) in var.iter_mut().enumerate().take(k) {
+            let mut sum = 0.0;
+            for a in 0..k {
+                for b in 0..k {
+                    sum += inverse[i][a] * meat[a][b] * inverse[b][i];
+                }
+            }
+            *v = sum;
+        }
+        Ok(var)
+    }
+}
+
 /// Solve `a x = b` (the first `k ≤ 3` rows) by Gaussian elimination with
 /// partial pivoting; `None` if singular.
 fn solve_small(mut a: [[f64; 3]; 3], mut b: [f64; 3], k: usize) -> Option<[f64; 3]> {
@@ -975,6 +1028,16 @@ pub fn fit_with_yield(
             let dof_k = (nu - k) as f64;
             let s2 = f.ssr / dof_k.max(1.0);
             let mut var: [f64; 3] = [0, 1, 2].map(|i| s2 * f.inverse[i][i]);
+            // The larger of the classic and the sandwich variance: the
+            // sandwich allows for noise that differs between the points.
+            if let Some(t) = hb {
+                let yd = yield_data(&d, &idx, &d.y, h, t);
+                if let Ok(hc3) = yd.hc3_variances(f.p, k, &f.inverse) {
+                    for i in 0..k {
+                        var[i] = var[i].max(hc3[i]);
+                    }
+                }
+            }
             if let (Some((c, c_std, l2)), Some(t)) = (end_spread, hb) {
                 let refit = |c_alt: f64| {
                     let yd = yield_data(&d, &idx, &ys_at(c_alt, l2), h, t);
