@@ -387,6 +387,10 @@ struct YieldRow {
     /// Seeds whose first (default-plan) interval found the yield stress, so
     /// that the second swept the yield plan.
     switched: u64,
+    /// Placed intervals whose 95 % interval of n, M, τy held the truth.
+    covered: [usize; 3],
+    /// Mean and RMS of τy's error over its stated standard uncertainty.
+    z_yield: (f64, f64),
     out: Outcome<3>,
 }
 
@@ -398,6 +402,8 @@ fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usiz
     let d = HelicalConfig::default();
     let mut tally = Tally::new();
     let mut switched = 0;
+    let mut covered = [0usize; 3];
+    let mut z_yield = Vec::new();
     for seed in 0..seeds {
         let scene = helical_scene(fluid, 2000 + seed);
         let mut cfg = helical_config_for(&scene, 0);
@@ -435,6 +441,17 @@ fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usiz
             .filter(|r| r.sweep_plan == SweepPlan::YieldStress)
             .take(placed)
             .collect();
+        let holds = |ci: Option<(f64, f64)>, truth: f64| {
+            usize::from(ci.is_some_and(|(lo, hi)| lo <= truth && truth <= hi))
+        };
+        for r in &placed_rs {
+            if let (Some(y), Some(u)) = (r.yield_stress_pa, r.yield_stress_std_pa) {
+                z_yield.push((y - t.yield_stress_pa) / u);
+            }
+            covered[0] += holds(r.flow_behaviour_n_ci95, t.flow_behaviour_n);
+            covered[1] += holds(r.consistency_m_ci95, t.consistency_m_pa_sn);
+            covered[2] += holds(r.yield_stress_ci95, t.yield_stress_pa);
+        }
         tally.seed(
             placed,
             placed_rs.iter().map(|r| {
@@ -454,6 +471,14 @@ fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usiz
         point_s,
         fluid,
         switched,
+        covered,
+        z_yield: {
+            let k = z_yield.len().max(1) as f64;
+            (
+                z_yield.iter().sum::<f64>() / k,
+                (z_yield.iter().map(|z| z * z).sum::<f64>() / k).sqrt(),
+            )
+        },
         out: tally.finish(),
     }
 }
@@ -852,8 +877,8 @@ fn main() {
             .map(|p| format!("{p:.1}"))
             .collect();
         let mut csv = String::from(
-            "yield_openings_pct,yield_point_s,fluid,switched,seeds,period_s,measured,missing,\
-             n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct,\
+            "yield_openings_pct,yield_point_s,fluid,switched,seeds,covered_n,covered_m,covered_yield,\
+             yield_z_mean,yield_z_rms,period_s,measured,missing,n_err_median,n_err_p95,m_err_median_pct,m_err_p95_pct,\
              yield_err_median_pct,yield_err_p95_pct\n",
         );
         println!(
@@ -865,18 +890,23 @@ fn main() {
         for r in &rows {
             let _ = write!(
                 csv,
-                "{},{},{},{},{seeds},{:.1},{},{}",
+                "{},{},{},{},{seeds},{},{},{},{:.2},{:.2},{:.1},{},{}",
                 o.join(" "),
                 r.point_s,
                 r.fluid,
                 r.switched,
+                r.covered[0],
+                r.covered[1],
+                r.covered[2],
+                r.z_yield.0,
+                r.z_yield.1,
                 r.out.period_s,
                 r.out.measured,
                 r.out.missing
             );
             r.out.csv_errors(&mut csv);
             println!(
-                "  {:>18}, {:>4} s points: switched {}/{seeds}, interval {:.1} s; p95 n {:.4}, M {:.2} %, τy {:.2} %, worst p95/target {:.2}, missing {}",
+                "  {:>18}, {:>4} s points: switched {}/{seeds}, interval {:.1} s; p95 n {:.4}, M {:.2} %, τy {:.2} %, worst p95/target {:.2}, missing {}; 95 % intervals hold n {}, M {}, τy {} of {}; τy z mean {:.2}, RMS {:.2}",
                 r.fluid,
                 r.point_s,
                 r.switched,
@@ -885,7 +915,13 @@ fn main() {
                 r.out.errors[1].1,
                 r.out.errors[2].1,
                 r.out.worst(&HELICAL_TARGETS),
-                r.out.missing
+                r.out.missing,
+                r.covered[0],
+                r.covered[1],
+                r.covered[2],
+                r.out.measured,
+                r.z_yield.0,
+                r.z_yield.1
             );
         }
         std::fs::write(docs.join("sweep-helical-yield.csv"), csv)
