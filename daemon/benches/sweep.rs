@@ -30,11 +30,11 @@ mod svg;
 
 use device_sim::fluid::Rheology;
 use device_sim::Scene;
-use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth};
+use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth, HelicalTruth};
 use rheod::harness::Harness;
 use rheod::helical::{HelicalConfig, HelicalStation};
 use rheod::multi::{AnyStation, StationSet};
-use rheod::record::SweepPlan;
+use rheod::record::{IntervalRecord, SweepPlan};
 use rheod::step_plan::StepSource;
 use rheod::{OperatorCommand, StationConfig};
 use std::fmt::Write as _;
@@ -452,20 +452,7 @@ fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usiz
             covered[1] += holds(r.consistency_m_ci95, t.consistency_m_pa_sn);
             covered[2] += holds(r.yield_stress_ci95, t.yield_stress_pa);
         }
-        tally.seed(
-            placed,
-            placed_rs.iter().map(|r| {
-                (
-                    r.finished_s,
-                    [
-                        r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
-                        r.consistency_m_pa_sn
-                            .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
-                        yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
-                    ],
-                )
-            }),
-        );
+        tally.seed(placed, placed_rs.iter().map(|r| helical_errors(r, &t)));
     }
     YieldRow {
         point_s,
@@ -511,17 +498,7 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         let t = helical_truth(&scene.fluid, 511.0);
         tally.seed(
             intervals,
-            h.intervals().iter().map(|r| {
-                (
-                    r.finished_s,
-                    [
-                        r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
-                        r.consistency_m_pa_sn
-                            .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
-                        yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
-                    ],
-                )
-            }),
+            h.intervals().iter().map(|r| helical_errors(r, &t)),
         );
     }
     HelicalRow {
@@ -529,6 +506,19 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         fluid,
         out: tally.finish(),
     }
+}
+
+/// A helical record's finish time and its errors: n, M (%), τy (%).
+fn helical_errors(r: &IntervalRecord, t: &HelicalTruth) -> (f64, [Option<f64>; 3]) {
+    (
+        r.finished_s,
+        [
+            r.flow_behaviour_n.map(|n| n - t.flow_behaviour_n),
+            r.consistency_m_pa_sn
+                .map(|m| 100.0 * (m / t.consistency_m_pa_sn - 1.0)),
+            yield_error_pct(r.yield_stress_pa, t.yield_stress_pa),
+        ],
+    )
 }
 
 /// The τy error (%) of a record: against the truth where the fluid has a
