@@ -254,9 +254,19 @@ pub fn run(opts: &DemoOptions, out: &mut impl Write) -> Result<(), DemoError> {
             .collect::<Result<Vec<_>, _>>()?
     };
     let mut h = Harness::with_stations(&scene, StationSet::from_stations(stations)?)?;
-    // As `rheod run` does: the yield-stress tables on a background thread,
-    // handed in when ready (with `--speed 0` a short demo may end first).
-    let mut hb_tables = crate::run::spawn_hb_tables(h.stations.hb_tables_wanted());
+    // Paced, as `rheod run` does: the yield-stress tables on a background
+    // thread, handed in when ready. Unpaced (`--speed 0`) the rig would run
+    // a dozen intervals in the seconds a table takes, every one of them
+    // `yield_stress_not_tested`; nothing there is real-time, so the tables
+    // are built first.
+    let mut hb_tables = if opts.speed > 0.0 {
+        crate::run::spawn_hb_tables(h.stations.hb_tables_wanted())
+    } else {
+        if let Err(e) = h.build_hb_tables() {
+            tracing::error!(error = %e, "yield-stress table not built; no yield stress will be tested");
+        }
+        None
+    };
     h.command(OperatorCommand::Start);
     let wanted = opts.cycles * u64::from(opts.stations);
     let limit = Duration::from_secs(

@@ -362,3 +362,44 @@ fn demo_runs_the_helical_station() {
             < 0.02
     );
 }
+
+/// `rheod demo --scene helical-hb-mud` as fast as it runs: the yield-stress
+/// table is built before the rig starts, so the first interval already tests
+/// the yield stress and the second sweeps the yield plan. (Built in the
+/// background, the table came after every interval of a short demo.)
+#[test]
+fn an_unpaced_helical_demo_tests_the_yield_stress_from_the_first_interval() {
+    let out = rheod(&["demo", "--scene", "helical-hb-mud", "--cycles", "2"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let intervals: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["record"] == "interval")
+        .collect();
+    assert_eq!(intervals.len(), 2, "{text}");
+    for v in &intervals {
+        assert_eq!(v["model"], "herschel_bulkley", "{v}");
+        assert!(
+            !v["flags"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|f| f == "yield_stress_not_tested"),
+            "{v}"
+        );
+        // Within 3 σ of the truth (the first interval's σ is wide).
+        let tau = v["yield_stress_pa"].as_f64().unwrap();
+        let u = v["yield_stress_std_pa"].as_f64().unwrap();
+        assert!((tau - 5.0).abs() <= 3.0 * u, "τy {tau} ± {u}");
+    }
+    assert_eq!(intervals[0]["sweep_plan"], "default");
+    assert_eq!(intervals[1]["sweep_plan"], "yield_stress");
+    // The yield plan's interval within the 5 % target.
+    let tau = intervals[1]["yield_stress_pa"].as_f64().unwrap();
+    assert!((tau / 5.0 - 1.0).abs() < 0.05, "τy {tau}");
+}
