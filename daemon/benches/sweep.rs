@@ -411,10 +411,7 @@ fn run_helical_yield(fluid: &'static str, point_s: f64, seeds: u64, placed: usiz
         cfg.point_s = d.point_s;
         cfg.yield_sweep_openings_pct = d.yield_sweep_openings_pct.clone();
         cfg.yield_point_s = point_s;
-        let station = HelicalStation::new(cfg, Duration::ZERO).expect("valid sweep config");
-        let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
-            .expect("one station");
-        let mut h = Harness::with_stations(&scene, set).expect("harness");
+        let mut h = helical_harness(&scene, cfg);
         h.build_hb_tables()
             .expect("the yield-stress table of a swept channel");
         h.command(OperatorCommand::Start);
@@ -482,10 +479,7 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
     for seed in 0..seeds {
         let scene = helical_scene(fluid, 2000 + seed);
         let cfg = helical_config(&scene, &s);
-        let station = HelicalStation::new(cfg, Duration::ZERO).expect("valid sweep config");
-        let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
-            .expect("one station");
-        let mut h = Harness::with_stations(&scene, set).expect("harness");
+        let mut h = helical_harness(&scene, cfg);
         // The yield-stress table (built once per aspect ratio in the
         // process). One that cannot be built leaves the station as a real
         // one would be: fitting without a yield stress, flagged.
@@ -506,6 +500,14 @@ fn run_helical(fluid: &'static str, s: HelicalSetting, seeds: u64, intervals: us
         fluid,
         out: tally.finish(),
     }
+}
+
+/// The harness of one helical station with `cfg` on `scene`.
+fn helical_harness(scene: &Scene, cfg: HelicalConfig) -> Harness {
+    let station = HelicalStation::new(cfg, Duration::ZERO).expect("valid sweep config");
+    let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(station))])
+        .expect("one station");
+    Harness::with_stations(scene, set).expect("harness")
 }
 
 /// A helical record's finish time and its errors: n, M (%), τy (%).

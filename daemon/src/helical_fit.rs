@@ -50,7 +50,7 @@
 //!   a generalised (Kozicki) Reynolds number above laminar.
 
 use crate::duct::{self, DuctError, FluxTable};
-use crate::duct_hb::{self, DuctHbError, HbFluxTable};
+use crate::duct_hb::{self, DuctHbError, HbFluxAtN, HbFluxTable};
 use crate::stats::f1_p_value;
 pub use crate::stats::{normal_quantile, student_t_quantile};
 use serde::Serialize;
@@ -337,6 +337,13 @@ struct YieldData<'a> {
     table: &'a HbFluxTable,
 }
 
+/// One point of a [`YieldData`] at some parameters ([`YieldData::row`]).
+struct Row {
+    misfit: f64,
+    slope: f64,
+    j: [f64; 3],
+}
+
 /// A yield-stress fit: `[τy, ln M, n]` (`n = 1` for Bingham).
 #[derive(Debug, Clone, Copy)]
 struct YieldFit {
@@ -366,6 +373,25 @@ impl<'a> YieldData<'a> {
         self.table.yield_max() * self.gh.iter().copied().fold(f64::INFINITY, f64::min)
     }
 
+    /// Point `i` at `p`: its `ln Q` misfit at the measured `G`, the slope
+    /// `∂ ln Q/∂ ln G` (> 1/n, as `∂ ln F/∂Y < 0`) that turns the misfit
+    /// into the `ln G` residual to first order, and that residual's
+    /// derivatives in `[τy, ln M, n]` (slope held).
+    fn row(&self, at: &HbFluxAtN<'_>, p: [f64; 3], i: usize) -> Result<Row, DuctHbError> {
+        let [tau, ln_m, n] = p;
+        let (x, y, gh) = (self.x[i], self.y[i], self.gh[i]);
+        let yn = tau / gh;
+        let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
+        let u = y + self.ln_h - ln_m;
+        let slope = 1.0 / n - yn * d_y;
+        let w = 1.0 / slope;
+        Ok(Row {
+            misfit: u / n + ln_f - x,
+            slope,
+            j: [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w],
+        })
+    }
+
     /// One pass over the points at `p` (the first `k` parameters free).
     ///
     /// Each residual is the `ln Q` misfit divided by its point's slope
@@ -385,28 +411,19 @@ impl<'a> YieldData<'a> {
         a: &mut [[f64; 3]; 3],
         g: &mut [f64; 3],
     ) -> Result<(f64, f64), DuctHbError> {
-        let [tau, ln_m, n] = p;
-        let at = self.table.at_n(n)?;
+        let at = self.table.at_n(p[2])?;
         *a = [[0.0; 3]; 3];
         *g = [0.0; 3];
         let (mut ssr_held, mut ssr) = (0.0, 0.0);
-        for (i, ((&x, &y), &gh)) in self.x.iter().zip(&self.y).zip(&self.gh).enumerate() {
-            let yn = tau / gh;
-            let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
-            let u = y + self.ln_h - ln_m;
-            let misfit = u / n + ln_f - x;
-            // ln Q misfit at the measured G, over ∂ ln Q/∂ ln G (> 1/n, as
-            // ∂ ln F/∂Y < 0): the ln G residual to first order.
-            let slope = 1.0 / n - yn * d_y;
+        for i in 0..self.x.len() {
+            let Row { misfit, slope, j } = self.row(&at, p, i)?;
             fresh[i] = slope;
-            let w = 1.0 / slope;
-            let r = misfit * w;
+            let r = misfit * (1.0 / slope);
             ssr += r * r;
             if let Some(h) = held {
                 let rh = misfit * (1.0 / h[i]);
                 ssr_held += rh * rh;
             }
-            let j = [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w];
             for (r1, j1) in j.iter().enumerate().take(k) {
                 g[r1] += j1 * r;
                 for (c1, j2) in j.iter().enumerate().take(k) {
@@ -432,16 +449,11 @@ impl YieldData<'_> {
         k: usize,
         inverse: &[[f64; 3]; 3],
     ) -> Result<[f64; 3], DuctHbError> {
-        let [tau, ln_m, n] = p;
-        let at = self.table.at_n(n)?;
+        let at = self.table.at_n(p[2])?;
         let mut meat = [[0.0; 3]; 3];
-        for ((&x, &y), &gh) in self.x.iter().zip(&self.y).zip(&self.gh) {
-            let yn = tau / gh;
-            let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
-            let u = y + self.ln_h - ln_m;
-            let w = 1.0 / (1.0 / n - yn * d_y);
-            let r = (u / n + ln_f - x) * w;
-            let j = [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w];
+        for i in 0..self.x.len() {
+            let Row { misfit, slope, j } = self.row(&at, p, i)?;
+            let r = misfit * (1.0 / slope);
             let mut lev = 0.0;
             for (a, ja) in j.iter().enumerate().take(k) {
                 for (b, jb) in j.iter().enumerate().take(k) {

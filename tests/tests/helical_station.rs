@@ -11,7 +11,7 @@ use device_sim::Scene;
 use rheo_integration_tests::fault_at;
 use rheod::demo::helical_config_for;
 use rheod::harness::{Event, Harness};
-use rheod::helical::HelicalStation;
+use rheod::helical::{HelicalConfig, HelicalStation};
 use rheod::helical_fit::Model;
 use rheod::multi::AnyStation;
 use rheod::record::{Interlock, IntervalRecord, PhaseName, SweepPlan};
@@ -19,9 +19,18 @@ use rheod::{OperatorCommand, StationSet};
 use std::time::Duration;
 
 fn harness(scene: &Scene) -> Harness {
-    let st = HelicalStation::new(helical_config_for(scene, 0), Duration::ZERO).unwrap();
+    harness_with(scene, helical_config_for(scene, 0), false)
+}
+
+/// A started station with `cfg` on `scene`, its yield-stress table handed in
+/// first when `with_yield`.
+fn harness_with(scene: &Scene, cfg: HelicalConfig, with_yield: bool) -> Harness {
+    let st = HelicalStation::new(cfg, Duration::ZERO).unwrap();
     let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(st))]).unwrap();
     let mut h = Harness::with_stations(scene, set).unwrap();
+    if with_yield {
+        h.build_hb_tables().expect("yield-stress table");
+    }
     h.command(OperatorCommand::Start);
     h
 }
@@ -318,7 +327,7 @@ fn until_the_table_is_handed_in_the_yield_stress_is_not_tested() {
 /// plan is empty, stay on the default plan.
 #[test]
 fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
-    let defaults = rheod::helical::HelicalConfig::default();
+    let defaults = HelicalConfig::default();
     let yield_openings = defaults.yield_sweep_openings_pct.clone();
     let (mut worst_tau, mut worst_n) = (0.0f64, 0.0f64);
     let (mut cover, mut runs) = ([0usize; 3], 0);
@@ -380,11 +389,7 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     let scene = Scene::load("helical-hb-mud").unwrap();
     let mut cfg = helical_config_for(&scene, 0);
     cfg.yield_sweep_openings_pct.clear();
-    let st = HelicalStation::new(cfg, Duration::ZERO).unwrap();
-    let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(st))]).unwrap();
-    let mut h = Harness::with_stations(&scene, set).unwrap();
-    h.build_hb_tables().unwrap();
-    h.command(OperatorCommand::Start);
+    let mut h = harness_with(&scene, cfg, true);
     for r in intervals(&mut h, 3) {
         assert_eq!(r.sweep_plan, SweepPlan::Default, "{r:?}");
         assert_eq!(r.model, Some(Model::HerschelBulkley));
