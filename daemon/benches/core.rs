@@ -245,7 +245,8 @@ fn benches(c: &mut Criterion) {
 /// One helical interval of a Herschel–Bulkley mud (τy 5 Pa, M 0.3 Pa·sⁿ,
 /// n 0.6) through a 2 × 4 mm, 4-m channel (α = 0.5): 16 gradients 1.08×
 /// apart from 15 kPa/m (yield numbers 0.06–0.17), the flows from the sim's
-/// own solver with a fixed 0–0.3 % wobble on Δp.
+/// own solver with a fixed 0–0.3 % wobble on Δp, and standard errors as in
+/// [`common::station_like_sems`].
 fn sixteen_point_hb_interval() -> (rheod::helical_fit::Channel, Vec<rheod::helical_fit::Point>) {
     let ch = rheod::helical_fit::Channel {
         height_m: 0.002,
@@ -257,10 +258,12 @@ fn sixteen_point_hb_interval() -> (rheod::helical_fit::Channel, Vec<rheod::helic
         .map(|i| {
             let g = 15e3 * 1.08f64.powi(i);
             let wobble = 1.0 + 0.003 * ((i * 7919) % 13) as f64 / 13.0;
+            let q = device_sim::duct_hb::flow_m3_s(0.002, 0.004, g, 5.0, 0.3, 0.6);
             rheod::helical_fit::Point {
-                flow_m3_s: device_sim::duct_hb::flow_m3_s(0.002, 0.004, g, 5.0, 0.3, 0.6),
+                flow_m3_s: q,
                 dp_pa: g * 4.0 * wobble,
                 dp2_pa: None,
+                sems: Some(common::station_like_sems(q, g * 4.0, i)),
             }
         })
         .collect();

@@ -166,20 +166,54 @@ pub fn parse_csv(path: &str, text: &str) -> Result<Vec<StepMeans>, AnalyzeError>
     Ok(steps)
 }
 
-/// Parse the CSV of `analyze helical`: `flow_m3_s,dp_pa[,dp2_pa]`.
+/// Parse the CSV of `analyze helical`: `flow_m3_s,dp_pa[,dp2_pa]` and,
+/// optionally, the standard errors `flow_sem_m3_s,dp_sem_pa[,dp2_sem_pa]`
+/// (both or neither of the first two, on every row; the drops taken as
+/// uncorrelated). With them the fit weights each point by its errors.
 pub fn parse_helical_csv(
     path: &str,
     text: &str,
 ) -> Result<Vec<crate::helical_fit::Point>, AnalyzeError> {
-    let rows = parse_table(path, text, &["flow_m3_s", "dp_pa"], &["dp2_pa"])?;
-    let pts: Vec<_> = rows
-        .into_iter()
-        .map(|(_, r)| crate::helical_fit::Point {
+    let rows = parse_table(
+        path,
+        text,
+        &["flow_m3_s", "dp_pa"],
+        &["dp2_pa", "flow_sem_m3_s", "dp_sem_pa", "dp2_sem_pa"],
+    )?;
+    let mut pts = Vec::with_capacity(rows.len());
+    for (line, r) in rows {
+        let csv_err = |message: String| AnalyzeError::Csv {
+            path: path.to_string(),
+            line,
+            message,
+        };
+        let sems = match (r[3], r[4]) {
+            (None, None) => None,
+            (Some(q), Some(p)) => {
+                let p2 = r[5].unwrap_or(0.0);
+                if q < 0.0 || p < 0.0 || p2 < 0.0 {
+                    return Err(csv_err("standard errors must not be negative".into()));
+                }
+                Some(crate::helical_fit::PointSems {
+                    flow_m3_s: q,
+                    dp_pa: p,
+                    dp2_pa: p2,
+                    dp_dp2_cov_pa2: 0.0,
+                })
+            }
+            _ => {
+                return Err(csv_err(
+                    "give both flow_sem_m3_s and dp_sem_pa, or neither".into(),
+                ))
+            }
+        };
+        pts.push(crate::helical_fit::Point {
             flow_m3_s: r[0].unwrap_or(0.0),
             dp_pa: r[1].unwrap_or(0.0),
             dp2_pa: r[2],
-        })
-        .collect();
+            sems,
+        });
+    }
     if pts.is_empty() {
         return Err(AnalyzeError::NoSteps);
     }
@@ -377,6 +411,28 @@ pub fn poiseuille(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn helical_csv_takes_standard_errors_or_none() {
+        let pts = parse_helical_csv("h.csv", "flow_m3_s,dp_pa,dp2_pa\n1e-6,1000,500\n").unwrap();
+        assert_eq!(pts[0].sems, None);
+        let text =
+            "flow_m3_s,dp_pa,dp2_pa,flow_sem_m3_s,dp_sem_pa,dp2_sem_pa\n1e-6,1000,500,1e-9,3,2\n";
+        let s = parse_helical_csv("h.csv", text).unwrap()[0].sems.unwrap();
+        assert_eq!(
+            (s.flow_m3_s, s.dp_pa, s.dp2_pa, s.dp_dp2_cov_pa2),
+            (1e-9, 3.0, 2.0, 0.0)
+        );
+        let e = parse_helical_csv("h.csv", "flow_m3_s,dp_pa,dp_sem_pa\n1e-6,1000,3\n").unwrap_err();
+        assert!(matches!(e, AnalyzeError::Csv { line: 2, .. }), "{e}");
+        assert!(e.to_string().contains("flow_sem_m3_s"), "{e}");
+        let e = parse_helical_csv(
+            "h.csv",
+            "flow_m3_s,dp_pa,flow_sem_m3_s,dp_sem_pa\n1e-6,1000,1e-9,-3\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("negative"), "{e}");
+    }
 
     #[test]
     fn csv_errors_name_the_line() {

@@ -24,7 +24,7 @@
 
 use crate::duct::{self, DuctError, FluxTable};
 use crate::duct_hb::HbFluxTable;
-use crate::helical_fit::{self, Channel, FitOptions, Point};
+use crate::helical_fit::{self, Channel, FitOptions, Point, PointSems};
 use crate::record::{
     FaultRecord, Interlock, IntervalPoint, IntervalRecord, PhaseChange, PhaseName, SweepPlan,
 };
@@ -259,7 +259,7 @@ struct Sweep {
     step_since: Duration,
     dp: SteadyWindow,
     flow: SteadyWindow,
-    point: Option<(Duration, Stats, Stats, Stats)>,
+    point: Option<(Duration, PointStats)>,
     points_in_step: usize,
     /// When valve 8 reported the step's opening; the steadiness windows hold
     /// only data from then on, so the valve's travel cannot pass as steady.
@@ -268,6 +268,49 @@ struct Sweep {
     unsteady_steps: usize,
     lost_at_start: u64,
 }
+
+/// The readings averaged into one point: flow meter 3, the two drops, and
+/// their sum `p2 − p7` (whose scatter gives the drops' covariance).
+#[derive(Debug, Clone, Copy, Default)]
+struct PointStats {
+    q: Stats,
+    d1: Stats,
+    d2: Stats,
+    total: Stats,
+}
+
+impl PointStats {
+    /// The point at `opening_pct`, with the standard errors of its means
+    /// (the wire's rounding included).
+    fn point(&self, opening_pct: f64, two: bool) -> IntervalPoint {
+        let sem_p = |s: &Stats| s.std_of_mean_quantised(PRESSURE_COUNT_PA);
+        let (v1, v2, vt) = (
+            sem_p(&self.d1).powi(2),
+            sem_p(&self.d2).powi(2),
+            sem_p(&self.total).powi(2),
+        );
+        IntervalPoint {
+            opening_pct,
+            flow_m3_s: self.q.mean(),
+            dp_pa: self.d1.mean(),
+            dp2_pa: two.then(|| self.d2.mean()),
+            flow_sem_m3_s: self.q.std_of_mean_quantised(FLOW_COUNT_M3_S),
+            dp_sem_pa: v1.sqrt(),
+            dp2_sem_pa: two.then(|| v2.sqrt()),
+            // var(d1 + d2) = var d1 + var d2 + 2 cov, kept inside the
+            // Cauchy–Schwarz bound against the estimates' own noise.
+            dp_dp2_cov_pa2: two.then(|| {
+                let lim = (v1 * v2).sqrt();
+                (0.5 * (vt - v1 - v2)).clamp(-lim, lim)
+            }),
+        }
+    }
+}
+
+/// One count of flow meter 3's reading on the wire (the `Flow` layout).
+const FLOW_COUNT_M3_S: f64 = protocol::signal::FLOW.signals[0].factor;
+/// One count of a gauge's reading on the wire (the `Pressure` layout).
+const PRESSURE_COUNT_PA: f64 = protocol::signal::PRESSURE.signals[0].factor;
 
 #[derive(Debug, Clone)]
 enum Phase {
@@ -752,9 +795,10 @@ impl HelicalStation {
                             let (dp, dp2) = (p2 - p5, p5 - pressure_pa);
                             if let Phase::Sweep(s) = &mut self.phase {
                                 s.dp.push(t, dp);
-                                if let Some((_, _, d1, d2)) = &mut s.point {
-                                    d1.push(dp);
-                                    d2.push(dp2);
+                                if let Some((_, st)) = &mut s.point {
+                                    st.d1.push(dp);
+                                    st.d2.push(dp2);
+                                    st.total.push(dp + dp2);
                                 }
                             }
                             self.evaluate(now);
@@ -782,8 +826,8 @@ impl HelicalStation {
                 }
                 if let Phase::Sweep(s) = &mut self.phase {
                     s.flow.push(t, flow_m3_s);
-                    if let Some((_, q, _, _)) = &mut s.point {
-                        q.push(flow_m3_s);
+                    if let Some((_, st)) = &mut s.point {
+                        st.q.push(flow_m3_s);
                     }
                 }
                 self.evaluate(now);
@@ -818,21 +862,16 @@ impl HelicalStation {
                     return;
                 }
                 if s.dp.is_steady(rel, 1.0) && s.flow.is_steady(rel, 1e-10) {
-                    s.point = Some((now, Stats::default(), Stats::default(), Stats::default()));
+                    s.point = Some((now, PointStats::default()));
                 }
             }
-            Some((since, q, d1, d2)) => {
+            Some((since, st)) => {
                 if now < *since + point_s {
                     return;
                 }
-                if q.count() >= 3 && d1.count() >= 3 {
+                if st.q.count() >= 3 && st.d1.count() >= 3 {
                     let two = self.cfg.second_length_m.is_some();
-                    s.points.push(IntervalPoint {
-                        opening_pct: opening,
-                        flow_m3_s: q.mean(),
-                        dp_pa: d1.mean(),
-                        dp2_pa: two.then(|| d2.mean()),
-                    });
+                    s.points.push(st.point(opening, two));
                     s.points_in_step += 1;
                 }
                 s.point = None;
@@ -880,6 +919,12 @@ impl HelicalStation {
                 flow_m3_s: p.flow_m3_s,
                 dp_pa: p.dp_pa,
                 dp2_pa: p.dp2_pa,
+                sems: Some(PointSems {
+                    flow_m3_s: p.flow_sem_m3_s,
+                    dp_pa: p.dp_sem_pa,
+                    dp2_pa: p.dp2_sem_pa.unwrap_or(0.0),
+                    dp_dp2_cov_pa2: p.dp_dp2_cov_pa2.unwrap_or(0.0),
+                }),
             })
             .collect();
         let opts = FitOptions {

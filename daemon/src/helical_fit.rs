@@ -12,6 +12,19 @@
 //!   (relative errors, as the sensors' are) by Levenberg–Marquardt on
 //!   `(n, ln M)`; standard errors from `s² (JᵀJ)⁻¹` with the residual scatter
 //!   `s² = SSR/(N − 2)`; 95 % intervals from Student's t.
+//! - **Weights**: when every point carries the standard errors of its means
+//!   ([`PointSems`], as the station's do), each residual is weighted by
+//!   `1/u(ln G)`: the drops' errors by the path `G` took (their covariance
+//!   included), the flow's through `∂ ln G/∂ ln Q = n`, each at least
+//!   `model_accuracy_ln_g`. The weights are scaled to a mean square of 1, so
+//!   the scatter `s²` is still estimated from the residuals (a wrong overall
+//!   size of the standard errors does not change the stated uncertainty)
+//!   and only their shape is taken. It matters on the rig: the gauges' noise
+//!   is relative to the line pressure, so the lowest flows' `G` (a small
+//!   difference of large pressures) is 5–8× noisier than the highest flows'.
+//!   Unweighted, the nested tests took that noise for a curvature (a yield
+//!   stress claimed for 3 of 100 power-law runs at the 0.1 % level) and τy
+//!   sat 0.6 σ low.
 //! - **Yield stress**: with a [`HbFluxTable`] for the channel,
 //!   `Q = h³ (G h/M)^(1/n) F(n, α, Y)`, `Y = τy/(G h)`, is fitted too
 //!   (Herschel–Bulkley: `(τy, ln M, n)`; Bingham: `n = 1`). `G` is implicit
@@ -34,13 +47,16 @@
 //!   against Bingham) at the stricter `yield_test_level` (0.1 %).
 //!   Herschel–Bulkley needs both its tests; when both two-parameter models
 //!   beat Newtonian the one with the smaller sum of squares is reported.
-//!   Why 0.1 %: on the simulated rig the tests are anti-conservative (the
-//!   points of one valve opening share their errors, so the residuals are
-//!   not independent); at 1 % a yield stress was claimed for 4 of 20
+//!   Why 0.1 %: unweighted, on the simulated rig, the tests were
+//!   anti-conservative; at 1 % a yield stress was claimed for 4 of 20
 //!   Newtonian and 1 of 20 power-law runs, and `n ≠ 1` for 5 of 20 Bingham
-//!   runs at 5 %. The scatter a test measures against is never taken below
-//!   `model_accuracy_ln_g`, so near-exact data cannot resolve a model on
-//!   rounding or on the flux tables' own errors.
+//!   runs at 5 %. The cause was the points' unequal noise (see **Weights**;
+//!   the two points of one opening are not correlated, −0.03 over 320
+//!   pairs). With the weights, 0 of 100 power-law runs claim a yield stress
+//!   at 0.1 %; the level stays until its power is charted. The scatter a
+//!   test measures against is never taken below `model_accuracy_ln_g`, so
+//!   near-exact data cannot resolve a model on rounding or on the flux
+//!   tables' own errors.
 //! - **Outliers**: points whose residual exceeds 4 robust standard deviations
 //!   (1.4826 × median absolute residual) of a first fit are dropped, at most a
 //!   fifth of the points, and the fit repeated; the record says how many.
@@ -93,6 +109,24 @@ pub struct Point {
     pub dp_pa: f64,
     /// Pressure drop over the second channel, with two channels.
     pub dp2_pa: Option<f64>,
+    /// Standard errors of the point's means, when known: the fit then
+    /// weights each point by them (see the module docs).
+    pub sems: Option<PointSems>,
+}
+
+/// Standard errors of a [`Point`]'s means (from the readings averaged into
+/// it). The two drops share gauge 5, so they are anti-correlated: their
+/// covariance is needed for the error of the total drop the fit uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointSems {
+    /// Standard error of the mean flow.
+    pub flow_m3_s: f64,
+    /// Standard error of the mean drop over the first channel.
+    pub dp_pa: f64,
+    /// Standard error of the mean drop over the second channel (0 with one).
+    pub dp2_pa: f64,
+    /// Covariance of the two mean drops (0 when not known).
+    pub dp_dp2_cov_pa2: f64,
 }
 
 /// The model reported: the Marsh tube's four (serde names `newtonian`,
@@ -224,7 +258,9 @@ pub struct Fit {
     /// End loss per channel at the interval's mean flow (two channels),
     /// from `c Q²` fitted to the point-by-point separation, and its standard error.
     pub end_loss_pa: Option<(f64, f64)>,
-    /// Residual standard deviation of `ln G`.
+    /// Residual standard deviation of `ln G` (of the weighted residuals,
+    /// weights scaled to a mean square of 1, when the points carry
+    /// standard errors).
     pub residual_std: f64,
     /// p-value of the power law against Newtonian (F-test).
     pub power_law_p_value: Option<f64>,
@@ -246,9 +282,13 @@ pub struct Fit {
     pub flags: Vec<FitFlag>,
 }
 
+/// The points in logarithms, `x = ln(Q/h³)`, `y = ln G`, and each point's
+/// weight `w = 1/u(ln G)`, scaled to a mean `w²` of 1 (all 1 when the
+/// points carry no standard errors).
 struct Data {
     x: Vec<f64>,
     y: Vec<f64>,
+    w: Vec<f64>,
 }
 
 /// Least squares of `y = m + n (x − ln F(n))` (with `m = ln(M/h)`).
@@ -265,12 +305,17 @@ fn levenberg_marquardt(
         let lf = lnf(n)?;
         Ok(idx
             .iter()
-            .map(|&i| (d.y[i] - m - n * (d.x[i] - lf)).powi(2))
+            .map(|&i| (d.w[i] * (d.y[i] - m - n * (d.x[i] - lf))).powi(2))
             .sum())
     };
+    let sw2: f64 = idx.iter().map(|&i| d.w[i] * d.w[i]).sum();
     let best_m = |n: f64| -> Result<f64, FitError> {
         let lf = lnf(n)?;
-        Ok(idx.iter().map(|&i| d.y[i] - n * (d.x[i] - lf)).sum::<f64>() / idx.len() as f64)
+        Ok(idx
+            .iter()
+            .map(|&i| d.w[i] * d.w[i] * (d.y[i] - n * (d.x[i] - lf)))
+            .sum::<f64>()
+            / sw2)
     };
     let mut m = best_m(n)?;
     let mut ssr = resid(n, m)?;
@@ -281,13 +326,14 @@ fn levenberg_marquardt(
         // J rows: [∂/∂n, ∂/∂m] of the model.
         let (mut a11, mut a12, mut a22, mut g1, mut g2) = (0.0, 0.0, 0.0, 0.0, 0.0);
         for &i in idx {
-            let jn = d.x[i] - lf - n * dlf;
-            let r = d.y[i] - m - n * (d.x[i] - lf);
+            let w = d.w[i];
+            let jn = w * (d.x[i] - lf - n * dlf);
+            let r = w * (d.y[i] - m - n * (d.x[i] - lf));
             a11 += jn * jn;
-            a12 += jn;
-            a22 += 1.0;
+            a12 += jn * w;
+            a22 += w * w;
             g1 += jn * r;
-            g2 += r;
+            g2 += w * r;
         }
         let mut accepted = false;
         for _ in 0..30 {
@@ -332,6 +378,8 @@ fn levenberg_marquardt(
 struct YieldData<'a> {
     x: Vec<f64>,
     y: Vec<f64>,
+    /// Weights, as [`Data::w`].
+    w: Vec<f64>,
     gh: Vec<f64>,
     ln_h: f64,
     table: &'a HbFluxTable,
@@ -357,11 +405,12 @@ struct YieldFit {
 }
 
 impl<'a> YieldData<'a> {
-    fn new(x: Vec<f64>, y: Vec<f64>, h: f64, table: &'a HbFluxTable) -> Self {
+    fn new(x: Vec<f64>, y: Vec<f64>, w: Vec<f64>, h: f64, table: &'a HbFluxTable) -> Self {
         let gh = y.iter().map(|y| y.exp() * h).collect();
         YieldData {
             x,
             y,
+            w,
             gh,
             ln_h: h.ln(),
             table,
@@ -373,10 +422,10 @@ impl<'a> YieldData<'a> {
         self.table.yield_max() * self.gh.iter().copied().fold(f64::INFINITY, f64::min)
     }
 
-    /// Point `i` at `p`: its `ln Q` misfit at the measured `G`, the slope
-    /// `∂ ln Q/∂ ln G` (> 1/n, as `∂ ln F/∂Y < 0`) that turns the misfit
-    /// into the `ln G` residual to first order, and that residual's
-    /// derivatives in `[τy, ln M, n]` (slope held).
+    /// Point `i` at `p`: its weighted `ln Q` misfit at the measured `G`,
+    /// the slope `∂ ln Q/∂ ln G` (> 1/n, as `∂ ln F/∂Y < 0`) that turns the
+    /// misfit into the `ln G` residual to first order, and that weighted
+    /// residual's derivatives in `[τy, ln M, n]` (slope held).
     fn row(&self, at: &HbFluxAtN<'_>, p: [f64; 3], i: usize) -> Result<Row, DuctHbError> {
         let [tau, ln_m, n] = p;
         let (x, y, gh) = (self.x[i], self.y[i], self.gh[i]);
@@ -384,9 +433,9 @@ impl<'a> YieldData<'a> {
         let (ln_f, d_n, d_y) = at.ln_flux_and_derivatives(yn)?;
         let u = y + self.ln_h - ln_m;
         let slope = 1.0 / n - yn * d_y;
-        let w = 1.0 / slope;
+        let w = self.w[i] / slope;
         Ok(Row {
-            misfit: u / n + ln_f - x,
+            misfit: self.w[i] * (u / n + ln_f - x),
             slope,
             j: [d_y / gh * w, -w / n, (d_n - u / (n * n)) * w],
         })
@@ -775,12 +824,56 @@ pub fn fit_with_yield(
             got: points.len(),
         });
     }
-    let d = Data {
+    // Each point's variance of ln G from its drops (by the path its G took
+    // above) and of ln Q; none unless every point has standard errors.
+    let var_ln: Option<Vec<(f64, f64)>> = points
+        .iter()
+        .zip(&grads)
+        .map(|(p, g)| {
+            let e = p.sems?;
+            let (v1, v2, cov) = (e.dp_pa.powi(2), e.dp2_pa.powi(2), e.dp_dp2_cov_pa2);
+            let var_drop = match (two, p.dp2_pa, end_fit) {
+                // G from both drops less the fitted end losses.
+                (Some(l2), Some(_), Some(_)) => {
+                    (v1 + v2 + 2.0 * cov) / (g * (channel.length_m + l2)).powi(2)
+                }
+                // G from the difference of the drops.
+                (Some(l2), Some(_), None) if !end_unresolved => {
+                    (v1 + v2 - 2.0 * cov) / (g * (channel.length_m - l2)).powi(2)
+                }
+                // G from the first drop alone.
+                _ => v1 / p.dp_pa.powi(2),
+            };
+            let var_flow = (e.flow_m3_s / p.flow_m3_s).powi(2);
+            (var_drop.is_finite() && var_drop >= 0.0 && var_flow.is_finite())
+                .then_some((var_drop, var_flow))
+        })
+        .collect();
+    let floor2 = opts.model_accuracy_ln_g.powi(2).max(1e-12);
+    // Weights `1/u(ln G)`, the flow's share through `∂ ln G/∂ ln Q = n`
+    // (n = 1 until a first fit gives it), each at least the duct law's own
+    // accuracy; scaled to a mean `w²` of 1, so the sums of squares stay in
+    // units of ln G and the scatter is still estimated from the residuals.
+    let weights_at = |n: f64| -> Vec<f64> {
+        match &var_ln {
+            None => vec![1.0; points.len()],
+            Some(v) => {
+                let w: Vec<f64> = v
+                    .iter()
+                    .map(|(vd, vq)| 1.0 / (vd + n * n * vq + floor2).sqrt())
+                    .collect();
+                let scale = (w.iter().map(|w| w * w).sum::<f64>() / w.len() as f64).sqrt();
+                w.iter().map(|w| w / scale).collect()
+            }
+        }
+    };
+    let mut d = Data {
         x: points
             .iter()
             .map(|p| (p.flow_m3_s / h.powi(3)).ln())
             .collect(),
         y: grads.iter().map(|g| g.ln()).collect(),
+        w: weights_at(1.0),
     };
     let mut idx: Vec<usize> = (0..points.len()).collect();
     let range = {
@@ -795,13 +888,19 @@ pub fn fit_with_yield(
     } else {
         (1.0, 0.0, 0.0, 0, true)
     };
+    // The flow's share of the weights with the fitted n, and the fit again.
+    if identifiable && var_ln.is_some() {
+        d.w = weights_at(n_fit);
+        (n_fit, m_fit, ssr, iterations, converged) =
+            levenberg_marquardt(&d, &idx, table, n_fit, opts.max_iterations)?;
+    }
     // Robust pass: drop gross outliers of the first fit, then refit.
     let mut outliers = Vec::new();
     if identifiable && idx.len() >= 5 {
         let lf = table.flux(n_fit)?.ln();
         let res: Vec<f64> = idx
             .iter()
-            .map(|&i| d.y[i] - m_fit - n_fit * (d.x[i] - lf))
+            .map(|&i| d.w[i] * (d.y[i] - m_fit - n_fit * (d.x[i] - lf)))
             .collect();
         let mut abs: Vec<f64> = res.iter().map(|r| r.abs()).collect();
         abs.sort_by(f64::total_cmp);
@@ -839,10 +938,15 @@ pub fn fit_with_yield(
     let nu = idx.len();
     // Newtonian: closed form.
     let lf1 = table.flux(1.0)?.ln();
-    let m_newt = idx.iter().map(|&i| d.y[i] - (d.x[i] - lf1)).sum::<f64>() / nu as f64;
+    let sw2: f64 = idx.iter().map(|&i| d.w[i] * d.w[i]).sum();
+    let m_newt = idx
+        .iter()
+        .map(|&i| d.w[i] * d.w[i] * (d.y[i] - (d.x[i] - lf1)))
+        .sum::<f64>()
+        / sw2;
     let ssr_newt: f64 = idx
         .iter()
-        .map(|&i| (d.y[i] - m_newt - (d.x[i] - lf1)).powi(2))
+        .map(|&i| (d.w[i] * (d.y[i] - m_newt - (d.x[i] - lf1))).powi(2))
         .sum();
     let dof = (nu - 2) as f64;
     // ln G of every point with the end loss at `c_alt` instead of the fitted
@@ -869,7 +973,6 @@ pub fn fit_with_yield(
     // (`model_accuracy_ln_g`): a richer model that only fits better than
     // the law is known is not resolved by the data (and exact synthetic
     // data do not "prefer" a model on rounding).
-    let floor2 = opts.model_accuracy_ln_g.powi(2).max(1e-12);
     let nested_p = |ssr_small: f64, ssr_big: f64, dof_big: f64| {
         let s2 = (ssr_big / dof_big.max(1.0)).max(floor2);
         f1_p_value(((ssr_small - ssr_big) / s2).max(0.0), dof_big.max(1.0))
@@ -882,10 +985,11 @@ pub fn fit_with_yield(
         let dlf = table.dln_flux_dn(n_fit)?;
         let (mut a11, mut a12, mut a22) = (0.0, 0.0, 0.0);
         for &i in &idx {
-            let jn = d.x[i] - lf - n_fit * dlf;
+            let w = d.w[i];
+            let jn = w * (d.x[i] - lf - n_fit * dlf);
             a11 += jn * jn;
-            a12 += jn;
-            a22 += 1.0;
+            a12 += jn * w;
+            a22 += w * w;
         }
         let det = a11 * a22 - a12 * a12;
         var_n = s2 * a22 / det;
@@ -895,6 +999,7 @@ pub fn fit_with_yield(
                 let dd = Data {
                     x: d.x.clone(),
                     y: ys_at(c_alt, l2),
+                    w: d.w.clone(),
                 };
                 let (n1, m1, _, _, _) =
                     levenberg_marquardt(&dd, &idx, table, n_fit, opts.max_iterations)?;
@@ -924,7 +1029,8 @@ pub fn fit_with_yield(
     ) -> YieldData<'t> {
         let x: Vec<f64> = idx.iter().map(|&i| d.x[i]).collect();
         let y: Vec<f64> = idx.iter().map(|&i| y[i]).collect();
-        YieldData::new(x, y, h, t)
+        let w: Vec<f64> = idx.iter().map(|&i| d.w[i]).collect();
+        YieldData::new(x, y, w, h, t)
     }
     let (mut bingham, mut herschel) = (None::<YieldFit>, None::<YieldFit>);
     match hb {
@@ -1017,7 +1123,7 @@ pub fn fit_with_yield(
             n: identifiable.then_some(1.0),
             n_std: identifiable.then(|| var_n.sqrt()),
             m_ln: m_newt,
-            m_ln_std: (s2n / nu as f64).sqrt(),
+            m_ln_std: (s2n / sw2).sqrt(),
             tau: 0.0,
             tau_std: None,
             s: s2n.sqrt(),
@@ -1182,6 +1288,7 @@ mod tests {
                     flow_m3_s: q,
                     dp_pa: g * ch.length_m,
                     dp2_pa: None,
+                    sems: None,
                 }
             })
             .collect()
@@ -1205,6 +1312,47 @@ mod tests {
             std::hint::black_box(fit(&ch, &pts, &table, &FitOptions::default()).unwrap());
         }
         eprintln!("fit of 10 points: {:?}", t0.elapsed() / 100);
+    }
+
+    /// Points with standard errors are weighted by them: a point that says
+    /// it is 30× noisier moves the fit 30² times less, and the stated
+    /// uncertainty follows the points' own errors, not their mean scatter.
+    #[test]
+    fn points_are_weighted_by_their_standard_errors() {
+        let ch = channel();
+        let table = duct::table(ch.alpha()).unwrap();
+        let flows: Vec<f64> = (0..10).map(|i| 1e-6 * 1.3f64.powi(i)).collect();
+        let mut pts = points(&ch, 0.55, 0.8, &flows, &table);
+        // Small alternating errors everywhere, a 5 % one at the lowest flow.
+        for (i, p) in pts.iter_mut().enumerate() {
+            let e = if i == 0 {
+                0.05
+            } else {
+                1e-3 * [1.0, -1.0][i % 2]
+            };
+            p.dp_pa *= 1.0 + e;
+        }
+        let unweighted = fit(&ch, &pts, &table, &FitOptions::default()).unwrap();
+        for (i, p) in pts.iter_mut().enumerate() {
+            p.sems = Some(PointSems {
+                flow_m3_s: 1e-4 * p.flow_m3_s,
+                dp_pa: p.dp_pa * if i == 0 { 0.03 } else { 1e-3 },
+                dp2_pa: 0.0,
+                dp_dp2_cov_pa2: 0.0,
+            });
+        }
+        let weighted = fit(&ch, &pts, &table, &FitOptions::default()).unwrap();
+        let err = |f: &Fit| (f.n.unwrap() - 0.55).abs();
+        assert!(err(&unweighted) > 5e-3, "{unweighted:?}");
+        assert!(err(&weighted) < 0.1 * err(&unweighted), "{weighted:?}");
+        assert!(weighted.n_std.unwrap() < 0.5 * unweighted.n_std.unwrap());
+        assert!(err(&weighted) < 3.0 * weighted.n_std.unwrap());
+        // A point without standard errors turns the weighting off.
+        pts[3].sems = None;
+        assert_eq!(
+            fit(&ch, &pts, &table, &FitOptions::default()).unwrap().n,
+            unweighted.n
+        );
     }
 
     #[test]
@@ -1264,6 +1412,7 @@ mod tests {
                 flow_m3_s: q,
                 dp_pa: 2.0 * (1.0 / h) * (q / (h.powi(3) * table.flux(2.0).unwrap())).powf(2.6),
                 dp2_pa: None,
+                sems: None,
             })
             .collect();
         assert!(matches!(
@@ -1321,6 +1470,7 @@ mod tests {
                     flow_m3_s: q,
                     dp_pa: g * 2.0 + end,
                     dp2_pa: Some(g * 1.0 + end),
+                    sems: None,
                 }
             })
             .collect();
@@ -1373,6 +1523,7 @@ mod tests {
                     flow_m3_s: h.powi(3) * (g * h / m).powf(1.0 / n) * f,
                     dp_pa: g * ch.length_m,
                     dp2_pa: None,
+                    sems: None,
                 }
             })
             .collect()
@@ -1452,6 +1603,7 @@ mod tests {
                 ),
                 dp_pa: g * ch.length_m,
                 dp2_pa: None,
+                sems: None,
             })
             .collect();
         let f = fit_with_yield(&ch, &pts, &table, Some(hb), &FitOptions::default()).unwrap();

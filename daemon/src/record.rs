@@ -354,6 +354,16 @@ pub struct IntervalPoint {
     pub dp_pa: f64,
     /// `p5 − p7`, channel 6.
     pub dp2_pa: Option<f64>,
+    /// Standard error of the mean flow (the readings' scatter, with the
+    /// wire's rounding).
+    pub flow_sem_m3_s: f64,
+    /// Standard error of the mean `p2 − p5`.
+    pub dp_sem_pa: f64,
+    /// Standard error of the mean `p5 − p7`, channel 6.
+    pub dp2_sem_pa: Option<f64>,
+    /// Covariance of the two mean drops (they share gauge 5, so it is
+    /// negative), channel 6.
+    pub dp_dp2_cov_pa2: Option<f64>,
 }
 
 /// Which sweep a helical interval ran.

@@ -35,6 +35,7 @@ fn every_result_is_within_its_uncertainty_or_flagged() {
                                     flow_m3_s: q * (1.0 + noise * rng.normal()),
                                     dp_pa: g * ch.length_m * (1.0 + noise * rng.normal()),
                                     dp2_pa: None,
+                                    sems: None,
                                 }
                             })
                             .collect();
