@@ -7,7 +7,7 @@
 //! module does no I/O and knows nothing of phases.
 //!
 //! A yield-stress mud needs its lowest step above the yield (`τ_w ≳ 1.25 τy`,
-//! below that the flow is a few counts of flow meter 9 and says little), and
+//! below that the flow is a trickle and says little), and
 //! its steps spread as wide as the laminar limit and the fill allow: the
 //! yield stress and `n` are told apart by the curvature of the flow curve.
 //! The plan:
@@ -15,14 +15,14 @@
 //! - **Survey**: the first cycle (and the first after a fault or restart)
 //!   runs the configured `fill_steps_pa`.
 //! - **Adapted**: after a cycle with a model, the lowest step goes to
-//!   `1.25 τy` or where flow meter 9 reads a hundred counts, whichever is
+//!   `1.25 τy` or where flow meter 9 reads 1 mL/s, whichever is
 //!   higher (or stays where it was, for a mud without one), the highest to
 //!   the lowest of: the configured line limit (with margin), the pressure
 //!   where the model's Reynolds number reaches `reynolds_max`, and the
 //!   pressure at which the steps would use up more than 70 % of the last
 //!   fill's volume before the last one is measured. Steps are geometric in
 //!   between; a mud with a yield stress gets at least five.
-//! - **Steps that did not flow** (under half a count of flow meter 9)
+//! - **Steps that did not flow** (under 0.005 mL/s through flow meter 9)
 //!   without a model: the plan moves up, the lowest flowing step (or 1.25
 //!   times the highest stopped one) becomes the bottom, 25 % a step above it.
 //! - **Fixed**: `step_plan = "fixed"` in the config pins `fill_steps_pa`.

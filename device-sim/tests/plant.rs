@@ -249,3 +249,34 @@ fn without_commands_the_actuator_nodes_fall_back_to_safe() {
     run(&mut p, 4.6);
     assert!(!p.snapshot(slot0()).unwrap().fail_safe);
 }
+
+/// The wire never throws away what a transmitter resolves: each measured
+/// reading's count on the bus is no coarser than its default transmitter's
+/// resolution. (The flow count was 10⁻⁸ m³/s against the
+/// meter's 10⁻⁹; the helical channel's 0.2 mL/s points were then 20 counts,
+/// too few for the meter's noise to dither, and the fitted yield stress
+/// carried their quantisation bias.)
+#[test]
+fn the_wire_count_is_finer_than_every_transmitter_resolution() {
+    use protocol::ComponentKind;
+    use rheo_device_sim::scene::InstrumentParams;
+    for c in Component::ALL {
+        let measured = matches!(
+            c.kind(),
+            ComponentKind::PressureGauge
+                | ComponentKind::FlowMeter
+                | ComponentKind::GasMeter
+                | ComponentKind::LevelTransmitter
+                | ComponentKind::StrainGauge
+        );
+        let resolution = InstrumentParams::default_for(c).resolution;
+        if !measured || resolution == 0.0 {
+            continue;
+        }
+        let count = protocol::signal::tpdo_layout(c.kind()).signals[0].factor;
+        assert!(
+            count <= resolution * (1.0 + 1e-12),
+            "{c:?}: wire count {count:e} against the transmitter's {resolution:e}"
+        );
+    }
+}

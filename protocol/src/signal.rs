@@ -90,13 +90,18 @@ pub const PRESSURE: Layout = Layout {
     ],
 };
 
-/// Flow meter 9: volumetric flow in 10⁻⁸ m³/s (0.01 mL/s), ±0.05 m³/s.
+/// Flow meters 9 and HFM3: volumetric flow in 10⁻¹⁰ m³/s (0.1 µL/s),
+/// ±0.05 m³/s. The count is finer than the meters' own resolution (1 µL/s):
+/// at 10⁻⁸ m³/s, as it was, the helical channel's lowest flows (0.2 mL/s)
+/// were 20 counts, and their averaged readings kept a quantisation bias of
+/// up to 2 % that biased the fitted yield stress (the meter's noise, one or
+/// two µL/s, is too little dither for a count of 10 µL/s).
 pub const FLOW: Layout = Layout {
     name: "Flow",
     function: FUNCTION_TPDO1,
     dlc: 6,
     signals: &[
-        sig("flow", 0, 32, true, 1e-8, -0.05, 0.05, "m3/s"),
+        sig("flow", 0, 32, true, 1e-10, -0.05, 0.05, "m3/s"),
         flag("sensor_fault", 32),
         seq(40),
     ],

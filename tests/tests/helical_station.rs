@@ -1,9 +1,3 @@
-// The stated 95 % intervals hold the truth (96 intervals): n and M in at
-// least 85 (88 and 87 measured), τy in at least 80 (82 measured). τy's
-// falls short of 95 %: its estimates sit 0.6 σ low on this α = 0.5 rig
-// (about 0.5 % of τy; not on the α = 0.25 one, the sweep's figures),
-// a bias not yet explained. Before the sandwich variance the lowest
-// flows' extra noise left τy's interval holding 71 of the 96.
 //! The helical-channel station against the simulated Fig. 2.9 rig.
 
 use device_sim::fault::FaultKind;
@@ -205,9 +199,9 @@ fn a_herschel_bulkley_mud_is_fitted_with_its_yield_stress() {
     assert!(worst_tau <= 0.3, "τy: {worst_tau}");
     assert!(worst_n <= 0.03, "n: {worst_n}");
     // The intervals cover the truth about as often as they say (40 runs: a
-    // binomial 95 % range of about 0.85–1).
+    // binomial 95 % range of about 0.875–1; 0.975 each measured).
     for (what, c) in [("τy", tau_cover), ("n", n_cover), ("M", m_cover)] {
-        assert!(rate(c) >= 0.85, "{what} 95 % interval covers {}", rate(c));
+        assert!(rate(c) >= 0.875, "{what} 95 % interval covers {}", rate(c));
     }
 }
 
@@ -331,6 +325,7 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     let yield_openings = defaults.yield_sweep_openings_pct.clone();
     let (mut worst_tau, mut worst_n) = (0.0f64, 0.0f64);
     let (mut cover, mut runs) = ([0usize; 3], 0);
+    let mut tau_z = Vec::new();
     for seed in 1..=48 {
         let mut scene = Scene::load("helical-hb-mud").unwrap();
         scene.seed = seed;
@@ -350,28 +345,35 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
             assert!(r.finished_s - r.started_s >= 192.0, "seed {seed}: {r:?}");
             worst_tau = worst_tau.max((r.yield_stress_pa.unwrap() - 5.0).abs());
             worst_n = worst_n.max((r.flow_behaviour_n.unwrap() - 0.6).abs());
+            tau_z.push((r.yield_stress_pa.unwrap() - 5.0) / r.yield_stress_std_pa.unwrap());
             cover[0] += usize::from(covers(r.yield_stress_ci95, 5.0));
             cover[1] += usize::from(covers(r.flow_behaviour_n_ci95, 0.6));
             cover[2] += usize::from(covers(r.consistency_m_ci95, 0.3));
             runs += 1;
         }
     }
+    let z_mean = tau_z.iter().sum::<f64>() / runs as f64;
+    let z_rms = (tau_z.iter().map(|z| z * z).sum::<f64>() / runs as f64).sqrt();
     eprintln!(
         "yield plan, {runs} intervals: worst |τy − 5| {worst_tau:.3} Pa, |n − 0.6| {worst_n:.4}; \
-         95 % intervals hold τy {}, n {}, M {}",
+         95 % intervals hold τy {}, n {}, M {}; τy z mean {z_mean:+.2}, RMS {z_rms:.2}",
         cover[0], cover[1], cover[2]
     );
     // The targets (τy within 5 %, n within 0.02 at p95) hold for the worst of
     // these; the default plan's worst over 40 seeds is 0.3 Pa and 0.03.
     assert!(worst_tau <= 0.25, "τy: {worst_tau}");
     assert!(worst_n <= 0.02, "n: {worst_n}");
-    // The stated 95 % intervals hold the truth: at least 29 of 32 (a
-    // binomial 95 % at p = 0.95 gives 28–32). Before the sandwich variance
-    // the lowest flows' extra noise left τy's interval holding 84 % of the
-    // time on the sweep's 100 (z RMS 1.8).
-    for ((what, c), least) in ["τy", "n", "M"].iter().zip(cover).zip([80, 85, 85]) {
-        assert!(c >= least, "{what}: 95 % interval held {c} of {runs}");
+    // The stated 95 % intervals hold the truth about as often as they say:
+    // at least 87 of 96 (a binomial 95 % range at p = 0.95 is 87–95;
+    // measured τy 89, n 93, M 93), and τy is not biased against its σ.
+    // Before the points were weighted by their standard errors and the
+    // flow count was refined (10⁻⁸ → 10⁻¹⁰ m³/s), τy sat 0.6 σ low here
+    // and its interval held 82.
+    for (what, c) in ["τy", "n", "M"].iter().zip(cover) {
+        assert!(c >= 87, "{what}: 95 % interval held {c} of {runs}");
     }
+    assert!(z_mean.abs() <= 0.25, "τy z mean {z_mean}");
+    assert!((0.7..=1.3).contains(&z_rms), "τy z RMS {z_rms}");
 
     // A power-law mud on the same rig: the default plan throughout.
     use device_sim::fluid::Rheology;

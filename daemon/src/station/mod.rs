@@ -119,13 +119,15 @@ const REQUIRED: [Component; 16] = [
     Component::ValveEv21,
 ];
 
-/// A step's mean flow at or below this is no flow (half a count of flow
-/// meter 9: a mud at rest reads zero with its noise; one creeping at a
-/// count or two is flowing, and its step stays in the fit).
-const NO_FLOW_M3_S: f64 = 0.5 * FLOW_RESOLUTION_M3_S;
-/// An adapted plan's lowest step flows at least this much (a hundred
-/// counts of flow meter 9), so its reading is not a few counts.
-const PLAN_FLOW_MIN_M3_S: f64 = 100.0 * FLOW_RESOLUTION_M3_S;
+/// A step's mean flow at or below this (0.005 mL/s) is no flow: a mud at
+/// rest reads zero within flow meter 9's noise (about 0.002 mL/s a reading,
+/// less in a step's mean); one creeping at 0.01 mL/s or more is flowing, and
+/// its step stays in the fit.
+const NO_FLOW_M3_S: f64 = 5e-9;
+/// An adapted plan's lowest step flows at least this much (1 mL/s, a
+/// thousand times meter 9's resolution), so its reading is not a few counts
+/// of noise.
+const PLAN_FLOW_MIN_M3_S: f64 = 1e-6;
 /// Share of the line limit (gauge 8) an adapted plan's top step may reach.
 const PLAN_LINE_SHARE: f64 = 0.8;
 /// Share of the laminar Reynolds limit an adapted plan's top step may reach.
@@ -216,7 +218,7 @@ impl Fill {
     /// adaptive plan may go higher (a yield-stress mud that the configured
     /// finish does not move would otherwise fill until the fill timeout).
     fn finish_stalled(&self, cfg: &StationConfig) -> bool {
-        // Under a hundred counts of flow meter 9 (0.5 L takes 8 minutes):
+        // Under 1 mL/s through flow meter 9 (0.5 L takes 8 minutes):
         // a mud that barely yields at this setpoint, not a thin one.
         self.finishing
             && cfg.step_plan == StepPlanMode::Adaptive
@@ -1357,7 +1359,7 @@ impl Station {
             yield_floor_pa: 0.0,
             noise_known: true,
         };
-        // A step that did not flow (under half a count of flow meter 9) with
+        // A step that did not flow (under 0.005 mL/s through flow meter 9) with
         // its pressure drop standing is not a point of the flow curve but a
         // bound: the yield stress is at least its wall stress. Without the
         // pressure drop (the line lost) it is a failed step, and stays in.
