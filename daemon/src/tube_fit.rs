@@ -557,17 +557,49 @@ fn model_start(d: &Data, model: Model, mut th: [f64; P]) -> ([bool; P], [f64; P]
     (free, th)
 }
 
+/// A model's start, projected ([`model_start`]), with its residuals and
+/// Jacobian rows evaluated: what ranking the starts needs, and what the fit
+/// from it begins with (so that first evaluation is not repeated).
+struct Start {
+    free: [bool; P],
+    th: [f64; P],
+    r: Vec<f64>,
+    rows: Vec<[f64; P]>,
+    chi2: f64,
+}
+
+impl Start {
+    /// `None` outside the law's domain.
+    fn new(d: &Data, model: Model, start: [f64; P]) -> Option<Start> {
+        let (free, th) = model_start(d, model, start);
+        let cap = d.m() + 1;
+        let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
+        residuals(d, &th, &free, &mut r, &mut rows).then(|| Start {
+            free,
+            th,
+            chi2: chi2(&r),
+            r,
+            rows,
+        })
+    }
+}
+
 fn fit_from(d: &Data, model: Model, start: [f64; P], max_iter: usize) -> Option<ModelFit> {
-    let (free, mut th) = model_start(d, model, start);
+    fit_from_start(d, model, Start::new(d, model, start)?, max_iter)
+}
+
+fn fit_from_start(d: &Data, model: Model, start: Start, max_iter: usize) -> Option<ModelFit> {
+    let Start {
+        free,
+        mut th,
+        mut r,
+        mut rows,
+        chi2: mut c2,
+    } = start;
     let idx = free_index(&free);
     let np = idx.len();
     let cap = d.m() + 1;
-    let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
     let (mut tr, mut trows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
-    if !residuals(d, &th, &free, &mut r, &mut rows) {
-        return None;
-    }
-    let mut c2 = chi2(&r);
     // Levenberg–Marquardt with Nielsen's damping update (the gain ratio
     // of actual to predicted decrease sets λ, so a large-residual fit that
     // overshoots is damped in a step or two rather than by decades).
@@ -692,17 +724,17 @@ fn fit_model(d: &Data, model: Model, n0: f64, warm: &[&ModelFit]) -> Option<Mode
     // Best start first (by its χ²), and no further starts once a fit is as
     // good as the noise allows: another start could only find a minimum
     // the data cannot tell from this one.
-    let mut ranked: Vec<(f64, [f64; P])> = starts
+    let mut ranked: Vec<Start> = starts
         .into_iter()
         .filter_map(|(ty, n)| {
             let th = [ty, lnk_through(d, mid, ty, n, k)?, n, k];
-            Some((start_chi2(d, model, th)?, th))
+            Start::new(d, model, th)
         })
         .collect();
-    ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
+    ranked.sort_by(|a, b| a.chi2.total_cmp(&b.chi2));
     let mut best: Option<ModelFit> = None;
-    for (_, th) in ranked {
-        if let Some(f) = fit_from(d, model, th, 60) {
+    for st in ranked {
+        if let Some(f) = fit_from_start(d, model, st, 60) {
             // The two-parameter laws are close to linear in ln γ̇ (the power
             // law is linear at fixed k): one minimum, found from any start
             // unless the fit ended on a bound of τy.
@@ -726,14 +758,6 @@ fn on_yield_bound(d: &Data, f: &ModelFit) -> bool {
     }
     let (lower, upper) = at_bounds(d, &f.params, &[I_TY]);
     lower[0] || upper[0]
-}
-
-/// χ² of `model` at a start (projected as [`fit_from`] projects it).
-fn start_chi2(d: &Data, model: Model, start: [f64; P]) -> Option<f64> {
-    let (free, th) = model_start(d, model, start);
-    let cap = d.m() + 1;
-    let (mut r, mut rows) = (Vec::with_capacity(cap), Vec::with_capacity(cap));
-    residuals(d, &th, &free, &mut r, &mut rows).then(|| chi2(&r))
 }
 
 /// Whether a fit is as good as the noise allows: χ² within its 5 % tail
