@@ -167,9 +167,10 @@ pub fn parse_csv(path: &str, text: &str) -> Result<Vec<StepMeans>, AnalyzeError>
 }
 
 /// Parse the CSV of `analyze helical`: `flow_m3_s,dp_pa[,dp2_pa]` and,
-/// optionally, the standard errors `flow_sem_m3_s,dp_sem_pa[,dp2_sem_pa]`
-/// (both or neither of the first two, on every row; the drops taken as
-/// uncorrelated). With them the fit weights each point by its errors.
+/// optionally, the standard errors `flow_sem_m3_s,dp_sem_pa`, with two
+/// channels also `dp2_sem_pa` and, if known, the drops' covariance
+/// `dp_dp2_cov_pa2` (0 when absent), as a station record's points carry
+/// them. With them the fit weights each point by its errors.
 pub fn parse_helical_csv(
     path: &str,
     text: &str,
@@ -178,7 +179,13 @@ pub fn parse_helical_csv(
         path,
         text,
         &["flow_m3_s", "dp_pa"],
-        &["dp2_pa", "flow_sem_m3_s", "dp_sem_pa", "dp2_sem_pa"],
+        &[
+            "dp2_pa",
+            "flow_sem_m3_s",
+            "dp_sem_pa",
+            "dp2_sem_pa",
+            "dp_dp2_cov_pa2",
+        ],
     )?;
     let mut pts = Vec::with_capacity(rows.len());
     for (line, r) in rows {
@@ -190,15 +197,29 @@ pub fn parse_helical_csv(
         let sems = match (r[3], r[4]) {
             (None, None) => None,
             (Some(q), Some(p)) => {
-                let p2 = r[5].unwrap_or(0.0);
+                let p2 = match (r[2], r[5]) {
+                    (Some(_), Some(p2)) => p2,
+                    (Some(_), None) => {
+                        return Err(csv_err(
+                            "dp2_pa with standard errors needs dp2_sem_pa too".into(),
+                        ))
+                    }
+                    (None, _) => 0.0,
+                };
                 if q < 0.0 || p < 0.0 || p2 < 0.0 {
                     return Err(csv_err("standard errors must not be negative".into()));
+                }
+                let cov = r[6].unwrap_or(0.0);
+                if cov.abs() > p * p2 {
+                    return Err(csv_err(
+                        "|dp_dp2_cov_pa2| must not exceed dp_sem_pa · dp2_sem_pa".into(),
+                    ));
                 }
                 Some(crate::helical_fit::PointSems {
                     flow_m3_s: q,
                     dp_pa: p,
                     dp2_pa: p2,
-                    dp_dp2_cov_pa2: 0.0,
+                    dp_dp2_cov_pa2: cov,
                 })
             }
             _ => {
@@ -432,6 +453,17 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("negative"), "{e}");
+        let head = "flow_m3_s,dp_pa,dp2_pa,flow_sem_m3_s,dp_sem_pa";
+        let e = parse_helical_csv("h.csv", &format!("{head}\n1e-6,1000,500,1e-9,3\n")).unwrap_err();
+        assert!(e.to_string().contains("dp2_sem_pa"), "{e}");
+        let head = format!("{head},dp2_sem_pa,dp_dp2_cov_pa2");
+        let row = |cov: &str| format!("{head}\n1e-6,1000,500,1e-9,3,2,{cov}\n");
+        let s = parse_helical_csv("h.csv", &row("-4")).unwrap()[0]
+            .sems
+            .unwrap();
+        assert_eq!(s.dp_dp2_cov_pa2, -4.0);
+        let e = parse_helical_csv("h.csv", &row("-7")).unwrap_err();
+        assert!(e.to_string().contains("must not exceed"), "{e}");
     }
 
     #[test]

@@ -488,10 +488,12 @@ impl YieldData<'_> {
     /// The parameter variances at `p` by the heteroscedasticity-consistent
     /// sandwich estimator HC3 (MacKinnon & White 1985):
     /// `(JᵀJ)⁻¹ Σ (rᵢ/(1 − hᵢᵢ))² jᵢ jᵢᵀ (JᵀJ)⁻¹`, `hᵢᵢ = jᵢᵀ (JᵀJ)⁻¹ jᵢ`.
-    /// The classic `s² (JᵀJ)⁻¹` assumes the same noise at every point; the
-    /// lowest flows, which carry τy, are the noisiest (the flow meter's
-    /// absolute noise), and there the classic one understated u(τy) by
-    /// about 1.5× (z RMS 1.5–1.8 on the yield plan).
+    /// The classic `s² (JᵀJ)⁻¹` takes the (weighted) residuals to share one
+    /// scatter; where the points' own standard errors are not known, or
+    /// misstate how the noise differs between points, the sandwich follows
+    /// the residuals instead. Before the points were weighted, the classic
+    /// one understated u(τy) by about 1.5× on the yield plan (z RMS 1.5–1.8),
+    /// the lowest flows, which carry τy, being the noisiest.
     fn hc3_variances(
         &self,
         p: [f64; 3],
@@ -761,12 +763,16 @@ pub fn fit_with_yield(
         .second_length_m
         .filter(|l2| *l2 > 0.0 && (*l2 - channel.length_m).abs() > 1e-9);
     let mut end_unresolved = false;
+    // Per point, whether its G is the difference of the two drops (else the
+    // first drop over its length).
+    let mut by_difference = vec![false; points.len()];
     for (i, p) in points.iter().enumerate() {
         let g = match (two, p.dp2_pa) {
             (Some(l2), Some(dp2)) => {
                 let g = (p.dp_pa - dp2) / (channel.length_m - l2);
                 if g > 0.0 {
                     ends.push(p.dp_pa - g * channel.length_m);
+                    by_difference[i] = true;
                     g
                 } else {
                     end_unresolved = true;
@@ -829,7 +835,8 @@ pub fn fit_with_yield(
     let var_ln: Option<Vec<(f64, f64)>> = points
         .iter()
         .zip(&grads)
-        .map(|(p, g)| {
+        .zip(&by_difference)
+        .map(|((p, g), &by_difference)| {
             let e = p.sems?;
             let (v1, v2, cov) = (e.dp_pa.powi(2), e.dp2_pa.powi(2), e.dp_dp2_cov_pa2);
             let var_drop = match (two, p.dp2_pa, end_fit) {
@@ -838,7 +845,7 @@ pub fn fit_with_yield(
                     (v1 + v2 + 2.0 * cov) / (g * (channel.length_m + l2)).powi(2)
                 }
                 // G from the difference of the drops.
-                (Some(l2), Some(_), None) if !end_unresolved => {
+                (Some(l2), Some(_), None) if by_difference => {
                     (v1 + v2 - 2.0 * cov) / (g * (channel.length_m - l2)).powi(2)
                 }
                 // G from the first drop alone.

@@ -35,7 +35,8 @@ usage:
   rheod analyze poiseuille --diameter D --length L [--density RHO] --input FILE.csv
       Re-analyse recorded steps (CSV columns flow_m3_s,dp_pa[,flow_sem_m3_s,dp_sem_pa]).
   rheod analyze helical --height H --width W --length L [--second-length L2] [--density RHO] --input FILE.csv
-      Fit n and M to helical-channel points (CSV columns flow_m3_s,dp_pa[,dp2_pa]).
+      Fit the flow curve to helical-channel points (CSV columns flow_m3_s,dp_pa[,dp2_pa],
+      optionally with standard errors flow_sem_m3_s,dp_sem_pa[,dp2_sem_pa,dp_dp2_cov_pa2]).
   rheod model helical --height H --width W --n N --consistency M --gradient G [--yield-stress PA]
       Flow of a power-law (or, with --yield-stress, Herschel–Bulkley) fluid through a
       rectangular channel (a sizing tool).
