@@ -124,6 +124,13 @@ pub struct StationConfig {
     pub mass_gain_rel_std: f64,
     /// Use gauge 11; without it the tank inlet is taken as atmospheric.
     pub use_gauge11: bool,
+    /// Resolution of flow meter 9's transmitter: the step its readings
+    /// are rounded to before they reach the bus (finer than the wire's count,
+    /// 1e-10 m³/s). A mean's standard error keeps the rounding that the
+    /// readings' noise does not dither (Widrow), at the coarser of the two.
+    pub flow_resolution_m3_s: f64,
+    /// Resolution of the gauges' transmitters, as `flow_resolution_m3_s`.
+    pub pressure_resolution_pa: f64,
 }
 
 impl Default for StationConfig {
@@ -184,6 +191,8 @@ impl Default for StationConfig {
             level_gain_rel_std: 1e-3,
             mass_gain_rel_std: 5e-4,
             use_gauge11: true,
+            flow_resolution_m3_s: 1e-9,
+            pressure_resolution_pa: 1.0,
         }
     }
 }
@@ -291,6 +300,8 @@ impl StationConfig {
             ("flow_gain_rel_std", self.flow_gain_rel_std),
             ("level_gain_rel_std", self.level_gain_rel_std),
             ("mass_gain_rel_std", self.mass_gain_rel_std),
+            ("flow_resolution_m3_s", self.flow_resolution_m3_s),
+            ("pressure_resolution_pa", self.pressure_resolution_pa),
             (
                 "kinetic_energy_flag_fraction",
                 self.kinetic_energy_flag_fraction,
@@ -328,5 +339,40 @@ impl StationConfig {
             });
         }
         errs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The transmitters' resolutions may be 0 (no rounding) but not
+    /// negative or NaN, and a bad one is named (the helical station's:
+    /// tests/helical_station.rs).
+    #[test]
+    fn transmitter_resolutions_are_checked_by_name() {
+        let ok = StationConfig {
+            flow_resolution_m3_s: 0.0,
+            ..StationConfig::default()
+        };
+        assert!(ok.problems().is_empty(), "{:?}", ok.problems());
+        for (cfg, field) in [
+            (
+                StationConfig {
+                    flow_resolution_m3_s: -1e-9,
+                    ..StationConfig::default()
+                },
+                "flow_resolution_m3_s",
+            ),
+            (
+                StationConfig {
+                    pressure_resolution_pa: f64::NAN,
+                    ..StationConfig::default()
+                },
+                "pressure_resolution_pa",
+            ),
+        ] {
+            assert!(cfg.problems().iter().any(|e| e.field == field), "{field}");
+        }
     }
 }

@@ -95,6 +95,13 @@ pub struct HelicalConfig {
     pub reference_shear_rate_1_s: f64,
     /// Laminar limit of the generalised Reynolds number.
     pub laminar_reynolds_max: f64,
+    /// Resolution of flow meter 3's transmitter: the step its readings are
+    /// rounded to before they reach the bus (finer than the wire's count,
+    /// 1e-10 m³/s). A point's standard error keeps the rounding that the
+    /// readings' noise does not dither (Widrow), at the coarser of the two.
+    pub flow_resolution_m3_s: f64,
+    /// Resolution of the gauges' transmitters, as `flow_resolution_m3_s`.
+    pub pressure_resolution_pa: f64,
 }
 
 impl Default for HelicalConfig {
@@ -133,6 +140,8 @@ impl Default for HelicalConfig {
             density_kg_m3: 1200.0,
             reference_shear_rate_1_s: 511.0,
             laminar_reynolds_max: 2100.0,
+            flow_resolution_m3_s: 1e-9,
+            pressure_resolution_pa: 1.0,
         }
     }
 }
@@ -197,6 +206,14 @@ impl HelicalConfig {
         ] {
             if !(v.is_finite() && v > 0.0) {
                 errs.push(bad(f, "must be a positive number"));
+            }
+        }
+        for (f, v) in [
+            ("flow_resolution_m3_s", self.flow_resolution_m3_s),
+            ("pressure_resolution_pa", self.pressure_resolution_pa),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                errs.push(bad(f, "must be 0 or more"));
             }
         }
         if self.sweep_openings_pct.is_empty()
@@ -281,9 +298,14 @@ struct PointStats {
 
 impl PointStats {
     /// The point at `opening_pct`, with the standard errors of its means
-    /// (the wire's rounding included).
-    fn point(&self, opening_pct: f64, two: bool) -> IntervalPoint {
-        let sem_p = |s: &Stats| s.std_of_mean_quantised(PRESSURE_COUNT_PA);
+    /// (the rounding included: the coarser of the transmitters' resolution
+    /// and the wire's count).
+    fn point(&self, opening_pct: f64, two: bool, cfg: &HelicalConfig) -> IntervalPoint {
+        let (q_step, p_step) = (
+            cfg.flow_resolution_m3_s.max(FLOW_COUNT_M3_S),
+            cfg.pressure_resolution_pa.max(PRESSURE_COUNT_PA),
+        );
+        let sem_p = |s: &Stats| s.std_of_mean_quantised(p_step);
         let (v1, v2, vt) = (
             sem_p(&self.d1).powi(2),
             sem_p(&self.d2).powi(2),
@@ -294,7 +316,7 @@ impl PointStats {
             flow_m3_s: self.q.mean(),
             dp_pa: self.d1.mean(),
             dp2_pa: two.then(|| self.d2.mean()),
-            flow_sem_m3_s: self.q.std_of_mean_quantised(FLOW_COUNT_M3_S),
+            flow_sem_m3_s: self.q.std_of_mean_quantised(q_step),
             dp_sem_pa: v1.sqrt(),
             dp2_sem_pa: two.then(|| v2.sqrt()),
             // var(d1 + d2) = var d1 + var d2 + 2 cov, kept inside the
@@ -871,7 +893,7 @@ impl HelicalStation {
                 }
                 if st.q.count() >= 3 && st.d1.count() >= 3 {
                     let two = self.cfg.second_length_m.is_some();
-                    s.points.push(st.point(opening, two));
+                    s.points.push(st.point(opening, two, &self.cfg));
                     s.points_in_step += 1;
                 }
                 s.point = None;

@@ -355,7 +355,7 @@ pub struct IntervalPoint {
     /// `p5 − p7`, channel 6.
     pub dp2_pa: Option<f64>,
     /// Standard error of the mean flow (the readings' scatter, with the
-    /// wire's rounding).
+    /// transmitter's rounding where the scatter does not dither it).
     pub flow_sem_m3_s: f64,
     /// Standard error of the mean `p2 − p5`.
     pub dp_sem_pa: f64,

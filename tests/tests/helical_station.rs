@@ -397,3 +397,57 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
         assert_eq!(r.model, Some(Model::HerschelBulkley));
     }
 }
+
+/// A point's standard errors keep the rounding of the transmitters, not
+/// only the wire's much finer count: a meter without noise, rounding to
+/// 1 µL/s, reads one value throughout a point, and its mean is still only
+/// known to about `1e-9/√12` m³/s.
+#[test]
+fn a_quiet_meter_keeps_its_transmitter_rounding_in_the_points_errors() {
+    let mut scene = Scene::load("helical-mud").unwrap();
+    for (c, p) in scene.instruments.iter_mut() {
+        if matches!(c, protocol::Component::HelicalFlowMeter3) {
+            (p.noise_rel, p.noise_std, p.resolution) = (0.0, 0.0, 1e-9);
+        }
+    }
+    let sems = |flow_resolution_m3_s: f64| {
+        let cfg = HelicalConfig {
+            flow_resolution_m3_s,
+            ..helical_config_for(&scene, 0)
+        };
+        let mut h = harness_with(&scene, cfg, false);
+        let r = intervals(&mut h, 1).remove(0);
+        r.points
+            .iter()
+            .map(|p| p.flow_sem_m3_s)
+            .collect::<Vec<f64>>()
+    };
+    let rounding = 1e-9 / 12f64.sqrt();
+    for s in sems(1e-9) {
+        assert!((0.95 * rounding..1.2 * rounding).contains(&s), "{s:e}");
+    }
+    // Told the transmitter does not round, only the wire's 1e-10 is left.
+    for s in sems(0.0) {
+        assert!(s < 0.15 * rounding, "{s:e}");
+    }
+}
+
+#[test]
+fn the_transmitter_resolutions_are_checked_by_name() {
+    let ok = HelicalConfig {
+        pressure_resolution_pa: 0.0,
+        ..HelicalConfig::default()
+    };
+    assert!(ok.problems().is_empty(), "{:?}", ok.problems());
+    let bad = HelicalConfig {
+        flow_resolution_m3_s: -1e-9,
+        ..HelicalConfig::default()
+    };
+    let problems = bad.problems();
+    assert!(
+        problems
+            .iter()
+            .any(|e| e.to_string().contains("flow_resolution_m3_s")),
+        "{problems:?}"
+    );
+}

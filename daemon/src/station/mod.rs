@@ -1185,6 +1185,10 @@ impl Station {
 
     /// Close the current step (measured or timed out) and move to the next.
     fn next_step(&mut self, now: Duration, measured: bool) {
+        // The rounding a step's standard errors keep: the coarser of the
+        // transmitters' resolution and the wire's count.
+        let q_step = self.cfg.flow_resolution_m3_s.max(FLOW_RESOLUTION_M3_S);
+        let p_step = self.cfg.pressure_resolution_pa.max(PRESSURE_RESOLUTION_PA);
         let Phase::Fill(f) = &mut self.phase else {
             return;
         };
@@ -1195,9 +1199,9 @@ impl Station {
                     setpoint_pa,
                     means: StepMeans {
                         flow_m3_s: s.flow.mean(),
-                        flow_sem_m3_s: s.flow.std_of_mean_quantised(FLOW_RESOLUTION_M3_S),
+                        flow_sem_m3_s: s.flow.std_of_mean_quantised(q_step),
                         dp_pa: s.dp.mean(),
-                        dp_sem_pa: s.dp.std_of_mean_quantised(PRESSURE_RESOLUTION_PA),
+                        dp_sem_pa: s.dp.std_of_mean_quantised(p_step),
                     },
                     steady_s: secs(now) - s.from_s,
                     samples: s.dp.count(),
