@@ -326,7 +326,9 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     let (mut worst_tau, mut worst_n) = (0.0f64, 0.0f64);
     let (mut cover, mut runs) = ([0usize; 3], 0);
     let mut tau_z = Vec::new();
-    for seed in 1..=48 {
+    // 200 seeds, as the issue asks of every yield-stress scene (about 90 s
+    // at opt-level 1).
+    for seed in 1..=200 {
         let mut scene = Scene::load("helical-hb-mud").unwrap();
         scene.seed = seed;
         let mut h = harness_with_yield(&scene);
@@ -363,14 +365,17 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     // these; the default plan's worst over 40 seeds is 0.3 Pa and 0.03.
     assert!(worst_tau <= 0.25, "τy: {worst_tau}");
     assert!(worst_n <= 0.02, "n: {worst_n}");
-    // The stated 95 % intervals hold the truth about as often as they say:
-    // at least 87 of 96 (a binomial 95 % range at p = 0.95 is 87–95;
-    // measured τy 89, n 93, M 93), and τy is not biased against its σ.
-    // Before the points were weighted by their standard errors and the
-    // flow count was refined (10⁻⁸ → 10⁻¹⁰ m³/s), τy sat 0.6 σ low here
-    // and its interval held 82.
+    // The stated 95 % intervals hold the truth in 93–97 % of the 400
+    // intervals (the issue's window; measured τy 375, n 385, M 383), and τy
+    // is not biased against its σ. Before the points were weighted by their
+    // standard errors and the flow count was refined (10⁻⁸ → 10⁻¹⁰ m³/s),
+    // τy sat 0.6 σ low here and its interval held 82 of the first 96.
     for (what, c) in ["τy", "n", "M"].iter().zip(cover) {
-        assert!(c >= 87, "{what}: 95 % interval held {c} of {runs}");
+        let rate = c as f64 / runs as f64;
+        assert!(
+            (0.93..=0.97).contains(&rate),
+            "{what}: 95 % interval held {c} of {runs}"
+        );
     }
     assert!(z_mean.abs() <= 0.25, "τy z mean {z_mean}");
     assert!((0.7..=1.3).contains(&z_rms), "τy z RMS {z_rms}");
