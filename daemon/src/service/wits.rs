@@ -6,6 +6,9 @@
 //! goes in both; the config chooses which are sent), Record 20 (mud report)
 //! `2015` density, `2016` funnel viscosity, `2018` PV, `2019` YP and
 //! `2050`–`2055` the viscometer readings at 3, 6, 100, 200, 300, 600 rpm.
+//! WITS has no item for τy, n or K (Record 20's others are gels, filtrate,
+//! retort, chemistry and the spares 2061–2065), so none is sent; the
+//! low-shear yield point follows from 2050 and 2051.
 //! This module owns the block format and the port; the values come from
 //! [`MudReport`].
 
