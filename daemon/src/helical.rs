@@ -301,10 +301,8 @@ impl PointStats {
     /// (the rounding included: the coarser of the transmitters' resolution
     /// and the wire's count).
     fn point(&self, opening_pct: f64, two: bool, cfg: &HelicalConfig) -> IntervalPoint {
-        let (q_step, p_step) = (
-            cfg.flow_resolution_m3_s.max(FLOW_COUNT_M3_S),
-            cfg.pressure_resolution_pa.max(PRESSURE_COUNT_PA),
-        );
+        let (q_step, p_step) =
+            crate::station::rounding_steps(cfg.flow_resolution_m3_s, cfg.pressure_resolution_pa);
         let sem_p = |s: &Stats| s.std_of_mean_quantised(p_step);
         let (v1, v2, vt) = (
             sem_p(&self.d1).powi(2),
@@ -328,11 +326,6 @@ impl PointStats {
         }
     }
 }
-
-/// One count of flow meter 3's reading on the wire (the `Flow` layout).
-const FLOW_COUNT_M3_S: f64 = protocol::signal::FLOW.signals[0].factor;
-/// One count of a gauge's reading on the wire (the `Pressure` layout).
-const PRESSURE_COUNT_PA: f64 = protocol::signal::PRESSURE.signals[0].factor;
 
 #[derive(Debug, Clone)]
 enum Phase {

@@ -132,10 +132,20 @@ const PLAN_FLOW_MIN_M3_S: f64 = 1e-6;
 const PLAN_LINE_SHARE: f64 = 0.8;
 /// Share of the laminar Reynolds limit an adapted plan's top step may reach.
 const PLAN_REYNOLDS_SHARE: f64 = 0.75;
-/// One count of flow meter 9's reading on the wire (the `Flow` layout).
+/// One count of a flow meter's reading on the wire (the `Flow` layout).
 const FLOW_RESOLUTION_M3_S: f64 = protocol::signal::FLOW.signals[0].factor;
 /// One count of a gauge's reading on the wire (the `Pressure` layout).
 const PRESSURE_RESOLUTION_PA: f64 = protocol::signal::PRESSURE.signals[0].factor;
+
+/// The rounding a mean's standard error keeps, flow (m³/s) and pressure
+/// (Pa): the coarser of the transmitters' configured resolution and the
+/// wire's count. Both station kinds use it.
+pub(crate) fn rounding_steps(flow_resolution_m3_s: f64, pressure_resolution_pa: f64) -> (f64, f64) {
+    (
+        flow_resolution_m3_s.max(FLOW_RESOLUTION_M3_S),
+        pressure_resolution_pa.max(PRESSURE_RESOLUTION_PA),
+    )
+}
 
 /// Absolute steadiness tolerances: Δp (Pa), flow (m³/s), mass (kg), level (m).
 const STEADY_ABS_DP_PA: f64 = 1.0;
@@ -1185,10 +1195,10 @@ impl Station {
 
     /// Close the current step (measured or timed out) and move to the next.
     fn next_step(&mut self, now: Duration, measured: bool) {
-        // The rounding a step's standard errors keep: the coarser of the
-        // transmitters' resolution and the wire's count.
-        let q_step = self.cfg.flow_resolution_m3_s.max(FLOW_RESOLUTION_M3_S);
-        let p_step = self.cfg.pressure_resolution_pa.max(PRESSURE_RESOLUTION_PA);
+        let (q_step, p_step) = rounding_steps(
+            self.cfg.flow_resolution_m3_s,
+            self.cfg.pressure_resolution_pa,
+        );
         let Phase::Fill(f) = &mut self.phase else {
             return;
         };
