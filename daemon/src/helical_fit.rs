@@ -40,6 +40,14 @@
 //!   flagged [`FitFlag::YieldStressOutOfRange`]. Without a table (it is
 //!   built in the background at start-up) only Newtonian and power law are
 //!   tried, flagged [`FitFlag::YieldStressNotTested`].
+//! - **Yield-stress uncertainties**: with the points' standard errors, the
+//!   variances of `(τy, ln M, n)` are those errors propagated to first order
+//!   through the fit and the end-loss fit together (`ErrorPaths`: the end
+//!   loss is fitted from the same drops, so its error is correlated with
+//!   each gradient's), 95 % intervals with the normal factor; the classic
+//!   `s² (JᵀJ)⁻¹` is their floor, with Student's factor where larger.
+//!   Without standard errors: the larger of the classic and the HC3
+//!   sandwich, plus the end loss's spread, with Student's factor.
 //! - **Model selection** ("no more than the data needs"), nested F-tests:
 //!   a free `n` against Newtonian (power law) at `model_test_level` (5 %);
 //!   a yield stress (Bingham against Newtonian, Herschel–Bulkley against
@@ -117,7 +125,7 @@ pub struct Point {
 /// Standard errors of a [`Point`]'s means (from the readings averaged into
 /// it). The two drops share gauge 5, so they are anti-correlated: their
 /// covariance is needed for the error of the total drop the fit uses.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PointSems {
     /// Standard error of the mean flow.
     pub flow_m3_s: f64,
@@ -534,6 +542,90 @@ impl YieldData<'_> {
     }
 }
 
+/// How each point's measured errors reach the `ln G` a fit sees: the first
+/// derivatives for propagating the points' standard errors through the
+/// whole estimate, end-loss fit included ([`YieldData::propagated_variances`]).
+///
+/// With two channels the end loss `c` is fitted from every point's two
+/// drops, and each gradient then takes `2 c Q²` off its own drops' sum: an
+/// error in a point's drops moves its own `ln G` and, through `c`, every
+/// other point's, and the two moves are correlated (the drops share gauge 5).
+/// Adding the end loss's spread to the fit's variance as if independent
+/// understated `u(τy)` on the yield plan by about a fifth (z RMS 1.22 on
+/// synthetic points with exactly known, independent Gaussian errors, 1.12
+/// with one channel).
+struct ErrorPaths {
+    /// Per point: `∂ ln G/∂Δp₁`, `∂ ln G/∂Δp₂` with the end loss held.
+    dy_dd: Vec<[f64; 2]>,
+    /// Per point: `∂c/∂Δp₁`, `∂c/∂Δp₂`, and `∂ ln G/∂c`; `None` without an
+    /// end-loss fit.
+    end: Option<Vec<[f64; 3]>>,
+    /// Per point: the variances of the mean drops, their covariance, and the
+    /// variance of `ln Q`.
+    var: Vec<[f64; 4]>,
+}
+
+impl YieldData<'_> {
+    /// The parameter variances at `p` by first-order propagation of the
+    /// points' own standard errors through the fit and the end-loss fit
+    /// together: `δp = −Σ gₜ (δyₜ − δxₜ/sₜ)`, `gₜ = (JᵀJ)⁻¹ jₜ wₜ`, with
+    /// `δy` each point's own drops' share plus `∂ ln G/∂c · δc`, and `δc`
+    /// from every point's drops; each point's terms summed with its drops'
+    /// covariance before squaring. `idx[t]` is the point of row `t`.
+    ///
+    /// The duct law's accuracy floor of the weights is not added: it guards
+    /// the weights against points more precise than the law, it is not an
+    /// error of each point (the sim's independent duct solver agrees with
+    /// the table to 6e-5). With it, on synthetic points with exactly known
+    /// errors, u(τy) came out 10 % high (z RMS 0.91); without it 0.99.
+    fn propagated_variances(
+        &self,
+        p: [f64; 3],
+        k: usize,
+        inverse: &[[f64; 3]; 3],
+        idx: &[usize],
+        paths: &ErrorPaths,
+    ) -> Result<[f64; 3], DuctHbError> {
+        let at = self.table.at_n(p[2])?;
+        let n_points = paths.dy_dd.len();
+        // Per point: g (zero for points left out of the fit) and 1/slope.
+        let mut g = vec![[0.0; 3]; n_points];
+        let mut inv_slope = vec![0.0; n_points];
+        for (t, &i) in idx.iter().enumerate() {
+            let Row { slope, j, .. } = self.row(&at, p, t)?;
+            for (a, ga) in g[i].iter_mut().enumerate().take(k) {
+                *ga = (0..k).map(|b| inverse[a][b] * j[b]).sum::<f64>() * self.w[t];
+            }
+            inv_slope[i] = 1.0 / slope;
+        }
+        // ∂p/∂c (negated), the end loss's pull on every fitted gradient.
+        let mut vc = [0.0; 3];
+        if let Some(end) = &paths.end {
+            for (gi, e) in g.iter().zip(end) {
+                for a in 0..k {
+                    vc[a] += gi[a] * e[2];
+                }
+            }
+        }
+        let mut var = [0.0; 3];
+        for i in 0..n_points {
+            let [a1, a2] = paths.dy_dd[i];
+            let [v1, v2, cov, vq] = paths.var[i];
+            let (b1, b2) = paths
+                .end
+                .as_ref()
+                .map_or((0.0, 0.0), |e| (e[i][0], e[i][1]));
+            for (a, v) in var.iter_mut().enumerate().take(k) {
+                let c1 = g[i][a] * a1 + vc[a] * b1;
+                let c2 = g[i][a] * a2 + vc[a] * b2;
+                let cq = g[i][a] * inv_slope[i];
+                *v += c1 * c1 * v1 + c2 * c2 * v2 + 2.0 * c1 * c2 * cov + cq * cq * vq;
+            }
+        }
+        Ok(var)
+    }
+}
+
 /// Solve `a x = b` (the first `k ≤ 3` rows) by Gaussian elimination with
 /// partial pivoting; `None` if singular.
 fn solve_small(mut a: [[f64; 3]; 3], mut b: [f64; 3], k: usize) -> Option<[f64; 3]> {
@@ -857,6 +949,65 @@ pub fn fit_with_yield(
         })
         .collect();
     let floor2 = opts.model_accuracy_ln_g.powi(2).max(1e-12);
+    // The same paths as first derivatives, for propagating the points'
+    // errors through the yield-stress fits (see `ErrorPaths`).
+    let error_paths = (hb.is_some() && points.iter().all(|p| p.sems.is_some())).then(|| {
+        let l1 = channel.length_m;
+        let end = end_fit.zip(two).map(|((c, _, _), l2)| {
+            let sq4: f64 = points.iter().map(|p| p.flow_m3_s.powi(4)).sum();
+            // The ends' scatter about `c Q²` against what their drops'
+            // errors allow (Birge's ratio): an entrance loss that is not
+            // `c Q²`, or drops noisier than stated, widens `c`'s share.
+            let chi2: f64 = points
+                .iter()
+                .zip(&ends)
+                .map(|(p, e)| {
+                    let s = p.sems.unwrap_or_default();
+                    let var_e = (l2 * l2 * s.dp_pa.powi(2) + l1 * l1 * s.dp2_pa.powi(2)
+                        - 2.0 * l1 * l2 * s.dp_dp2_cov_pa2)
+                        / (l1 - l2).powi(2);
+                    (e - c * p.flow_m3_s.powi(2)).powi(2) / var_e.max(1e-300)
+                })
+                .sum();
+            let birge = (chi2 / (points.len() - 1).max(1) as f64).max(1.0).sqrt();
+            points
+                .iter()
+                .zip(&grads)
+                .map(|(p, g)| {
+                    let q2 = p.flow_m3_s * p.flow_m3_s;
+                    [
+                        -birge * l2 * q2 / ((l1 - l2) * sq4),
+                        birge * l1 * q2 / ((l1 - l2) * sq4),
+                        -2.0 * q2 / (g * (l1 + l2)),
+                    ]
+                })
+                .collect()
+        });
+        let per_point = points.iter().zip(&grads).zip(&by_difference);
+        let dy_dd = per_point
+            .map(|((p, g), &by_difference)| match (two, p.dp2_pa, end_fit) {
+                (Some(l2), Some(_), Some(_)) => [1.0 / (g * (l1 + l2)); 2],
+                (Some(l2), Some(_), None) if by_difference => {
+                    let d = 1.0 / (g * (l1 - l2));
+                    [d, -d]
+                }
+                _ => [1.0 / p.dp_pa, 0.0],
+            })
+            .collect();
+        let var = points
+            .iter()
+            .map(|p| {
+                let e = p.sems.unwrap_or_default();
+                [
+                    e.dp_pa.powi(2),
+                    e.dp2_pa.powi(2),
+                    e.dp_dp2_cov_pa2,
+                    (e.flow_m3_s / p.flow_m3_s).powi(2),
+                ]
+            })
+            .collect();
+        ErrorPaths { dy_dd, end, var }
+    });
     // Weights `1/u(ln G)`, the flow's share through `∂ ln G/∂ ln Q = n`
     // (n = 1 until a first fit gives it), each at least the duct law's own
     // accuracy; scaled to a mean `w²` of 1, so the sums of squares stay in
@@ -1109,7 +1260,8 @@ pub fn fit_with_yield(
     if capped(bingham, p_bingham) || capped(herschel, p_hb_vs_pl) {
         flags.push(FitFlag::YieldStressOutOfRange);
     }
-    // The chosen model's values: n, u(n), ln(M/h), u(ln M), τy, u(τy), s, dof.
+    // The chosen model's values: n, u(n), ln(M/h), u(ln M), τy, u(τy), s, dof,
+    // and the 95 % coverage factors of [τy, ln M, n] (None: Student's at dof).
     struct Chosen {
         n: Option<f64>,
         n_std: Option<f64>,
@@ -1119,6 +1271,7 @@ pub fn fit_with_yield(
         tau_std: Option<f64>,
         s: f64,
         dof: f64,
+        factor: Option<[f64; 3]>,
     }
     let newtonian = || {
         let s2n = if nu > 1 {
@@ -1135,6 +1288,7 @@ pub fn fit_with_yield(
             tau_std: None,
             s: s2n.sqrt(),
             dof,
+            factor: None,
         }
     };
     let chosen = match (model, bingham, herschel) {
@@ -1147,15 +1301,19 @@ pub fn fit_with_yield(
             tau_std: None,
             s: (ssr / dof.max(1.0)).sqrt(),
             dof,
+            factor: None,
         },
         (Model::Bingham, Some(f), _) | (Model::HerschelBulkley, _, Some(f)) => {
             let k = if model == Model::Bingham { 2 } else { 3 };
             let dof_k = (nu - k) as f64;
+            let t95_k = student_t_quantile(0.975, dof_k.max(1.0));
+            let z95 = normal_quantile(0.975);
             let s2 = f.ssr / dof_k.max(1.0);
             let mut var: [f64; 3] = [0, 1, 2].map(|i| s2 * f.inverse[i][i]);
-            // The larger of the classic and the sandwich variance: the
-            // sandwich allows for noise that differs between the points.
-            if let Some(t) = hb {
+            // Without the points' own errors: the larger of the classic and
+            // the sandwich variance (the sandwich allows for noise that
+            // differs between the points), plus the end loss's spread.
+            if let Some(t) = hb.filter(|_| error_paths.is_none()) {
                 let yd = yield_data(&d, &idx, &d.y, h, t);
                 if let Ok(hc3) = yd.hc3_variances(f.p, k, &f.inverse) {
                     for i in 0..k {
@@ -1163,7 +1321,7 @@ pub fn fit_with_yield(
                     }
                 }
             }
-            if let (Some((c, c_std, l2)), Some(t)) = (end_spread, hb) {
+            if let (Some((c, c_std, l2)), Some(t), None) = (end_spread, hb, &error_paths) {
                 let refit = |c_alt: f64| {
                     let yd = yield_data(&d, &idx, &ys_at(c_alt, l2), h, t);
                     yield_lm(&yd, f.p, k, opts.max_iterations).map(|g| g.p)
@@ -1171,6 +1329,26 @@ pub fn fit_with_yield(
                 if let (Ok(hi), Ok(lo)) = (refit(c + c_std), refit(c - c_std)) {
                     for i in 0..k {
                         var[i] += (0.5 * (hi[i] - lo[i])).powi(2);
+                    }
+                }
+            }
+            // With them: what they give through the whole estimate, end-loss
+            // fit included (see `ErrorPaths`), a known-errors variance with
+            // the normal coverage factor; the classic one stays as the floor
+            // that catches a misfit or errors stated too small, with its
+            // Student factor where it is the larger. (The end loss's spread
+            // is not added to that floor: its quadrature sum is what
+            // overstated M's share and understated τy's; the ends' own
+            // misfit widens `c` inside the propagation instead.)
+            let mut factor = [t95_k; 3];
+            if let (Some(paths), Some(t)) = (&error_paths, hb) {
+                let yd = yield_data(&d, &idx, &d.y, h, t);
+                if let Ok(prop) = yd.propagated_variances(f.p, k, &f.inverse, &idx, paths) {
+                    for i in 0..k {
+                        if prop[i] >= var[i] {
+                            var[i] = prop[i];
+                            factor[i] = z95;
+                        }
                     }
                 }
             }
@@ -1191,11 +1369,13 @@ pub fn fit_with_yield(
                 tau_std: Some(var[0].sqrt()),
                 s: s2.sqrt(),
                 dof: dof_k,
+                factor: Some(factor),
             }
         }
         _ => newtonian(),
     };
     let t95 = student_t_quantile(0.975, chosen.dof.max(1.0));
+    let [k_tau, k_m, k_n] = chosen.factor.unwrap_or([t95; 3]);
     let m_ln = chosen.m_ln;
     let m_ln_std = chosen.m_ln_std;
     // M = h e^m.
@@ -1208,7 +1388,7 @@ pub fn fit_with_yield(
     let yield_stress_pa = tested.then_some(chosen.tau);
     let yield_stress_ci95 = chosen
         .tau_std
-        .map(|sd| (chosen.tau - t95 * sd, chosen.tau + t95 * sd));
+        .map(|sd| (chosen.tau - k_tau * sd, chosen.tau + k_tau * sd));
     let yield_stress_p_value = p_hb_vs_pl.or(p_bingham);
     // End loss per channel at the interval's mean Q², with its standard error.
     let end_loss_pa = end_fit.map(|(c, c_std, q2)| (c * q2, c_std * q2));
@@ -1239,15 +1419,15 @@ pub fn fit_with_yield(
         n_ci95: chosen
             .n_std
             .filter(|_| free_n)
-            .map(|sd| (n_eff - t95 * sd, n_eff + t95 * sd)),
+            .map(|sd| (n_eff - k_n * sd, n_eff + k_n * sd)),
         yield_stress_pa,
         yield_stress_std_pa: chosen.tau_std,
         yield_stress_ci95,
         consistency_m_pa_sn: m_val,
         consistency_m_std: m_std,
         m_ci95: (
-            h * (m_ln - t95 * m_ln_std).exp(),
-            h * (m_ln + t95 * m_ln_std).exp(),
+            h * (m_ln - k_m * m_ln_std).exp(),
+            h * (m_ln + k_m * m_ln_std).exp(),
         ),
         apparent_viscosity_pa_s: apparent,
         reference_shear_rate_1_s: opts.reference_shear_rate_1_s,
@@ -1586,6 +1766,96 @@ mod tests {
             ),
             Err(FitError::Geometry(_))
         ));
+    }
+
+    /// The stated `u(τy)` and `u(M)` of a Bingham fit cover the truth when
+    /// the points carry exactly known, independent Gaussian errors, on two
+    /// channels in series with an end loss (the yield plan's design and
+    /// errors on the simulated rig: six openings at 37–48 kPa/m, one at 27,
+    /// one at 9, two points each; τy rests on the lowest). The end loss is fitted from the same drops, so
+    /// its error is correlated with each gradient's: propagated separately
+    /// and added in quadrature, u(τy) came out a fifth short (z RMS 1.2,
+    /// the 95 % interval holding about 91 %).
+    #[test]
+    fn a_bingham_fits_uncertainty_covers_known_errors_through_the_end_loss() {
+        let ch = Channel {
+            second_length_m: Some(2.0),
+            ..wide()
+        };
+        let table = duct::table(ch.alpha()).unwrap();
+        let hb = cheap_hb_table();
+        let (tau, m) = (3.0, 0.03);
+        let h = ch.h();
+        let (l1, l2) = (ch.length_m, 2.0);
+        // Per opening, as the simulated rig gives them (its standard errors
+        // averaged over 60 seeds): the gradient, and gauges 2, 5 and 7's
+        // standard errors (the line's noise scales with its pressure; gauge
+        // 5, shared, makes the drops anti-correlated); two points each.
+        let design = [
+            (47.8e3, 140.0, 50.5, 12.0),
+            (47.1e3, 141.0, 54.6, 12.0),
+            (46.1e3, 138.0, 55.6, 15.0),
+            (44.5e3, 141.0, 54.8, 23.0),
+            (41.7e3, 141.0, 64.4, 20.0),
+            (36.8e3, 139.0, 72.8, 33.0),
+            (27.3e3, 139.0, 90.3, 64.0),
+            (9.1e3, 141.0, 126.0, 115.0),
+        ];
+        let rows: Vec<(f64, [f64; 3])> = design
+            .iter()
+            .flat_map(|&(g, s2, s5, s7)| [(g, [s2, s5, s7]); 2])
+            .collect();
+        let flows: Vec<f64> = rows
+            .iter()
+            .map(|&(g, _)| h.powi(3) * (g * h / m) * hb.flux(1.0, tau / (g * h)).unwrap())
+            .collect();
+        // End loss per channel about 240 Pa at the largest flow; the flow
+        // meter's standard error 0.05 %.
+        let q_max = flows.iter().copied().fold(0.0, f64::max);
+        let c = 240.0 / (q_max * q_max);
+        let sq = 5e-4;
+        let mut rng = device_sim::rng::Rng::new(7);
+        let (mut z_tau, mut z_m) = (Vec::new(), Vec::new());
+        let (mut cover_tau, mut cover_m) = (0, 0);
+        let runs = 300;
+        for _ in 0..runs {
+            let pts: Vec<Point> = rows
+                .iter()
+                .zip(&flows)
+                .map(|(&(g, [s2, s5, s7]), &q)| {
+                    let (n2, n5, n7) = (rng.normal() * s2, rng.normal() * s5, rng.normal() * s7);
+                    Point {
+                        flow_m3_s: q * (1.0 + sq * rng.normal()),
+                        dp_pa: g * l1 + c * q * q + n2 - n5,
+                        dp2_pa: Some(g * l2 + c * q * q + n5 - n7),
+                        sems: Some(PointSems {
+                            flow_m3_s: sq * q,
+                            dp_pa: s2.hypot(s5),
+                            dp2_pa: s5.hypot(s7),
+                            dp_dp2_cov_pa2: -s5 * s5,
+                        }),
+                    }
+                })
+                .collect();
+            let f = fit_with_yield(&ch, &pts, &table, Some(hb), &FitOptions::default()).unwrap();
+            assert_eq!(f.model, Model::Bingham, "{f:?}");
+            let t = f.yield_stress_pa.unwrap();
+            z_tau.push((t - tau) / f.yield_stress_std_pa.unwrap());
+            z_m.push((f.consistency_m_pa_sn - m) / f.consistency_m_std);
+            let (lo, hi) = f.yield_stress_ci95.unwrap();
+            cover_tau += usize::from(lo <= tau && tau <= hi);
+            cover_m += usize::from(f.m_ci95.0 <= m && m <= f.m_ci95.1);
+        }
+        let rms = |z: &[f64]| (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        let (r_tau, r_m) = (rms(&z_tau), rms(&z_m));
+        eprintln!("z RMS τy {r_tau:.3}, M {r_m:.3}; 95 % intervals hold τy {cover_tau}, M {cover_m} of {runs}");
+        // 300 runs: the RMS is known to about ±4 %, a coverage to ±1.3 %.
+        assert!((0.88..=1.12).contains(&r_tau), "τy z RMS {r_tau}");
+        assert!((0.88..=1.12).contains(&r_m), "M z RMS {r_m}");
+        for (what, c) in [("τy", cover_tau), ("M", cover_m)] {
+            let rate = c as f64 / runs as f64;
+            assert!((0.92..=0.98).contains(&rate), "{what}: {c} of {runs}");
+        }
     }
 
     #[test]

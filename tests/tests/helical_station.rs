@@ -366,7 +366,7 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     assert!(worst_tau <= 0.25, "τy: {worst_tau}");
     assert!(worst_n <= 0.02, "n: {worst_n}");
     // The stated 95 % intervals hold the truth in 93–97 % of the 400
-    // intervals (the issue's window; measured τy 375, n 385, M 383), and τy
+    // intervals (the issue's window; measured τy 378, n 383, M 382), and τy
     // is not biased against its σ. Before the points were weighted by their
     // standard errors and the flow count was refined (10⁻⁸ → 10⁻¹⁰ m³/s),
     // τy sat 0.6 σ low here and its interval held 82 of the first 96.
@@ -401,6 +401,50 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
         assert_eq!(r.sweep_plan, SweepPlan::Default, "{r:?}");
         assert_eq!(r.model, Some(Model::HerschelBulkley));
     }
+}
+
+/// The Bingham mud on the yield plan, 200 seeds (400 intervals after each
+/// learning one): Bingham every time, τy within 5 %, and the stated 95 %
+/// intervals of τy and M holding the truth in 93–97 % of them. Before the
+/// points' errors were propagated through the end-loss fit with the
+/// gradients (the end loss's spread had been added in quadrature), τy's
+/// interval held 367 of 400 (z RMS 1.22).
+#[test]
+fn a_bingham_mud_on_the_yield_plan_is_covered_by_its_intervals() {
+    let (mut cover, mut runs, mut worst_tau) = ([0usize; 2], 0, 0.0f64);
+    let mut tau_z = Vec::new();
+    for seed in 1..=200 {
+        let mut scene = Scene::load("helical-bingham").unwrap();
+        scene.seed = seed;
+        let mut h = harness_with_yield(&scene);
+        for r in &intervals(&mut h, 3)[1..] {
+            assert_eq!(r.sweep_plan, SweepPlan::YieldStress, "seed {seed}: {r:?}");
+            assert_eq!(r.model, Some(Model::Bingham), "seed {seed}: {r:?}");
+            let tau = r.yield_stress_pa.unwrap();
+            worst_tau = worst_tau.max((tau - 3.0).abs());
+            tau_z.push((tau - 3.0) / r.yield_stress_std_pa.unwrap());
+            cover[0] += usize::from(covers(r.yield_stress_ci95, 3.0));
+            cover[1] += usize::from(covers(r.consistency_m_ci95, 0.03));
+            runs += 1;
+        }
+    }
+    let z_mean = tau_z.iter().sum::<f64>() / runs as f64;
+    let z_rms = (tau_z.iter().map(|z| z * z).sum::<f64>() / runs as f64).sqrt();
+    eprintln!(
+        "Bingham yield plan, {runs} intervals: worst |τy − 3| {worst_tau:.3} Pa; 95 % intervals \
+         hold τy {}, M {}; τy z mean {z_mean:+.2}, RMS {z_rms:.2}",
+        cover[0], cover[1]
+    );
+    assert!(worst_tau <= 0.15, "τy: {worst_tau}");
+    for (what, c) in ["τy", "M"].iter().zip(cover) {
+        let rate = c as f64 / runs as f64;
+        assert!(
+            (0.93..=0.97).contains(&rate),
+            "{what}: 95 % interval held {c} of {runs}"
+        );
+    }
+    assert!(z_mean.abs() <= 0.25, "τy z mean {z_mean}");
+    assert!((0.85..=1.15).contains(&z_rms), "τy z RMS {z_rms}");
 }
 
 /// A point's standard errors keep the rounding of the transmitters, not
