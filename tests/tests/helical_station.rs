@@ -160,6 +160,25 @@ fn covers(ci: Option<(f64, f64)>, truth: f64) -> bool {
     ci.is_some_and(|(lo, hi)| lo <= truth && truth <= hi)
 }
 
+/// Mean and RMS of z-scores.
+fn z_mean_rms(z: &[f64]) -> (f64, f64) {
+    let n = z.len() as f64;
+    let mean = z.iter().sum::<f64>() / n;
+    (mean, (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt())
+}
+
+/// Each named 95 % interval held the truth in 93–97 % of `runs` (the
+/// yield-stress issue's window).
+fn assert_coverage_window(names: &[&str], held: &[usize], runs: usize) {
+    for (what, &c) in names.iter().zip(held) {
+        let rate = c as f64 / runs as f64;
+        assert!(
+            (0.93..=0.97).contains(&rate),
+            "{what}: 95 % interval held {c} of {runs}"
+        );
+    }
+}
+
 #[test]
 fn a_herschel_bulkley_mud_is_fitted_with_its_yield_stress() {
     let runs = 40;
@@ -354,8 +373,7 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
             runs += 1;
         }
     }
-    let z_mean = tau_z.iter().sum::<f64>() / runs as f64;
-    let z_rms = (tau_z.iter().map(|z| z * z).sum::<f64>() / runs as f64).sqrt();
+    let (z_mean, z_rms) = z_mean_rms(&tau_z);
     eprintln!(
         "yield plan, {runs} intervals: worst |τy − 5| {worst_tau:.3} Pa, |n − 0.6| {worst_n:.4}; \
          95 % intervals hold τy {}, n {}, M {}; τy z mean {z_mean:+.2}, RMS {z_rms:.2}",
@@ -370,13 +388,7 @@ fn after_a_yield_stress_interval_the_sweep_goes_lower_and_longer() {
     // is not biased against its σ. Before the points were weighted by their
     // standard errors and the flow count was refined (10⁻⁸ → 10⁻¹⁰ m³/s),
     // τy sat 0.6 σ low here and its interval held 82 of the first 96.
-    for (what, c) in ["τy", "n", "M"].iter().zip(cover) {
-        let rate = c as f64 / runs as f64;
-        assert!(
-            (0.93..=0.97).contains(&rate),
-            "{what}: 95 % interval held {c} of {runs}"
-        );
-    }
+    assert_coverage_window(&["τy", "n", "M"], &cover, runs);
     assert!(z_mean.abs() <= 0.25, "τy z mean {z_mean}");
     assert!((0.7..=1.3).contains(&z_rms), "τy z RMS {z_rms}");
 
@@ -428,21 +440,14 @@ fn a_bingham_mud_on_the_yield_plan_is_covered_by_its_intervals() {
             runs += 1;
         }
     }
-    let z_mean = tau_z.iter().sum::<f64>() / runs as f64;
-    let z_rms = (tau_z.iter().map(|z| z * z).sum::<f64>() / runs as f64).sqrt();
+    let (z_mean, z_rms) = z_mean_rms(&tau_z);
     eprintln!(
         "Bingham yield plan, {runs} intervals: worst |τy − 3| {worst_tau:.3} Pa; 95 % intervals \
          hold τy {}, M {}; τy z mean {z_mean:+.2}, RMS {z_rms:.2}",
         cover[0], cover[1]
     );
     assert!(worst_tau <= 0.15, "τy: {worst_tau}");
-    for (what, c) in ["τy", "M"].iter().zip(cover) {
-        let rate = c as f64 / runs as f64;
-        assert!(
-            (0.93..=0.97).contains(&rate),
-            "{what}: 95 % interval held {c} of {runs}"
-        );
-    }
+    assert_coverage_window(&["τy", "M"], &cover, runs);
     assert!(z_mean.abs() <= 0.25, "τy z mean {z_mean}");
     assert!((0.85..=1.15).contains(&z_rms), "τy z RMS {z_rms}");
 }
