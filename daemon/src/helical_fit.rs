@@ -44,10 +44,12 @@
 //!   variances of `(τy, ln M, n)` are those errors propagated to first order
 //!   through the fit and the end-loss fit together (`ErrorPaths`: the end
 //!   loss is fitted from the same drops, so its error is correlated with
-//!   each gradient's), 95 % intervals with the normal factor; the classic
-//!   `s² (JᵀJ)⁻¹` is their floor, with Student's factor where larger.
-//!   Without standard errors: the larger of the classic and the HC3
-//!   sandwich, plus the end loss's spread, with Student's factor.
+//!   each gradient's), 95 % intervals with the normal factor. The classic
+//!   interval (`s² (JᵀJ)⁻¹` with Student's factor) is their floor: the wider
+//!   of the two is reported, with its σ and factor. Without standard errors,
+//!   or where they do not propagate (NaN, a table error): the larger of the
+//!   classic and the HC3 sandwich variance, plus the end loss's spread, with
+//!   Student's factor.
 //! - **Model selection** ("no more than the data needs"), nested F-tests:
 //!   a free `n` against Newtonian (power law) at `model_test_level` (5 %);
 //!   a yield stress (Bingham against Newtonian, Herschel–Bulkley against
@@ -571,7 +573,13 @@ impl YieldData<'_> {
     /// together: `δp = −Σ gₜ (δyₜ − δxₜ/sₜ)`, `gₜ = (JᵀJ)⁻¹ jₜ wₜ`, with
     /// `δy` each point's own drops' share plus `∂ ln G/∂c · δc`, and `δc`
     /// from every point's drops; each point's terms summed with its drops'
-    /// covariance before squaring. `idx[t]` is the point of row `t`.
+    /// covariance before squaring. `idx[t]` is the point of row `t`. Left
+    /// out, as second order: the flow's own path into `c` (through the `Q²`
+    /// it is fitted against) and into `G` (through `2 c Q²`), about 0.3 % of
+    /// the flow's term on the yield plan. The ends' Birge ratio (see
+    /// `ErrorPaths`) scales `c`'s whole share, its covariance with each
+    /// point's own drops included: a heuristic for an end loss that is not
+    /// `c Q²`, estimated from `N − 1` ends yet given the normal factor.
     ///
     /// The duct law's accuracy floor of the weights is not added: it guards
     /// the weights against points more precise than the law, it is not an
@@ -951,25 +959,32 @@ pub fn fit_with_yield(
     let floor2 = opts.model_accuracy_ln_g.powi(2).max(1e-12);
     // The same paths as first derivatives, for propagating the points'
     // errors through the yield-stress fits (see `ErrorPaths`).
-    let error_paths = (hb.is_some() && points.iter().all(|p| p.sems.is_some())).then(|| {
+    let error_paths = (hb.is_some() && var_ln.is_some()).then(|| {
         let l1 = channel.length_m;
         let end = end_fit.zip(two).map(|((c, _, _), l2)| {
             let sq4: f64 = points.iter().map(|p| p.flow_m3_s.powi(4)).sum();
             // The ends' scatter about `c Q²` against what their drops'
             // errors allow (Birge's ratio): an entrance loss that is not
             // `c Q²`, or drops noisier than stated, widens `c`'s share.
-            let chi2: f64 = points
+            // A point whose end has no stated error (zero standard errors
+            // are valid input) says nothing about it and is left out.
+            let (chi2, counted) = points
                 .iter()
                 .zip(&ends)
-                .map(|(p, e)| {
+                .filter_map(|(p, e)| {
                     let s = p.sems.unwrap_or_default();
                     let var_e = (l2 * l2 * s.dp_pa.powi(2) + l1 * l1 * s.dp2_pa.powi(2)
                         - 2.0 * l1 * l2 * s.dp_dp2_cov_pa2)
                         / (l1 - l2).powi(2);
-                    (e - c * p.flow_m3_s.powi(2)).powi(2) / var_e.max(1e-300)
+                    let x = (e - c * p.flow_m3_s.powi(2)).powi(2) / var_e;
+                    (var_e > 0.0 && x.is_finite()).then_some(x)
                 })
-                .sum();
-            let birge = (chi2 / (points.len() - 1).max(1) as f64).max(1.0).sqrt();
+                .fold((0.0, 0usize), |(sum, n), x| (sum + x, n + 1));
+            let birge = if counted >= 2 {
+                (chi2 / (counted - 1) as f64).max(1.0).sqrt()
+            } else {
+                1.0
+            };
             points
                 .iter()
                 .zip(&grads)
@@ -1310,44 +1325,53 @@ pub fn fit_with_yield(
             let z95 = normal_quantile(0.975);
             let s2 = f.ssr / dof_k.max(1.0);
             let mut var: [f64; 3] = [0, 1, 2].map(|i| s2 * f.inverse[i][i]);
-            // Without the points' own errors: the larger of the classic and
-            // the sandwich variance (the sandwich allows for noise that
-            // differs between the points), plus the end loss's spread.
-            if let Some(t) = hb.filter(|_| error_paths.is_none()) {
+            // With the points' own errors: what they give through the whole
+            // estimate, end-loss fit included (see `ErrorPaths`), a
+            // known-errors variance with the normal coverage factor.
+            let prop = error_paths.as_ref().zip(hb).and_then(|(paths, t)| {
                 let yd = yield_data(&d, &idx, &d.y, h, t);
-                if let Ok(hc3) = yd.hc3_variances(f.p, k, &f.inverse) {
-                    for i in 0..k {
-                        var[i] = var[i].max(hc3[i]);
-                    }
-                }
-            }
-            if let (Some((c, c_std, l2)), Some(t), None) = (end_spread, hb, &error_paths) {
-                let refit = |c_alt: f64| {
-                    let yd = yield_data(&d, &idx, &ys_at(c_alt, l2), h, t);
-                    yield_lm(&yd, f.p, k, opts.max_iterations).map(|g| g.p)
-                };
-                if let (Ok(hi), Ok(lo)) = (refit(c + c_std), refit(c - c_std)) {
-                    for i in 0..k {
-                        var[i] += (0.5 * (hi[i] - lo[i])).powi(2);
-                    }
-                }
-            }
-            // With them: what they give through the whole estimate, end-loss
-            // fit included (see `ErrorPaths`), a known-errors variance with
-            // the normal coverage factor; the classic one stays as the floor
-            // that catches a misfit or errors stated too small, with its
-            // Student factor where it is the larger. (The end loss's spread
-            // is not added to that floor: its quadrature sum is what
-            // overstated M's share and understated τy's; the ends' own
-            // misfit widens `c` inside the propagation instead.)
+                yd.propagated_variances(f.p, k, &f.inverse, &idx, paths)
+                    .ok()
+                    .filter(|v| v.iter().take(k).all(|x| x.is_finite() && *x >= 0.0))
+            });
             let mut factor = [t95_k; 3];
-            if let (Some(paths), Some(t)) = (&error_paths, hb) {
-                let yd = yield_data(&d, &idx, &d.y, h, t);
-                if let Ok(prop) = yd.propagated_variances(f.p, k, &f.inverse, &idx, paths) {
+            match prop {
+                // The classic interval stays as the floor that catches a
+                // misfit or errors stated too small: whichever interval is
+                // wider is reported, with its σ and factor. (The end loss's
+                // spread is not added to that floor: its quadrature sum is
+                // what overstated M's share and understated τy's; the ends'
+                // own misfit widens `c` inside the propagation instead.)
+                Some(prop) => {
                     for i in 0..k {
-                        if prop[i] >= var[i] {
+                        if z95 * z95 * prop[i] >= t95_k * t95_k * var[i] {
                             var[i] = prop[i];
                             factor[i] = z95;
+                        }
+                    }
+                }
+                // Without them (or where they do not propagate): the larger
+                // of the classic and the sandwich variance (the sandwich
+                // allows for noise that differs between the points), plus
+                // the end loss's spread, with Student's factor.
+                None => {
+                    if let Some(t) = hb {
+                        let yd = yield_data(&d, &idx, &d.y, h, t);
+                        if let Ok(hc3) = yd.hc3_variances(f.p, k, &f.inverse) {
+                            for i in 0..k {
+                                var[i] = var[i].max(hc3[i]);
+                            }
+                        }
+                    }
+                    if let (Some((c, c_std, l2)), Some(t)) = (end_spread, hb) {
+                        let refit = |c_alt: f64| {
+                            let yd = yield_data(&d, &idx, &ys_at(c_alt, l2), h, t);
+                            yield_lm(&yd, f.p, k, opts.max_iterations).map(|g| g.p)
+                        };
+                        if let (Ok(hi), Ok(lo)) = (refit(c + c_std), refit(c - c_std)) {
+                            for i in 0..k {
+                                var[i] += (0.5 * (hi[i] - lo[i])).powi(2);
+                            }
                         }
                     }
                 }
@@ -1778,65 +1802,16 @@ mod tests {
     /// the 95 % interval holding about 91 %).
     #[test]
     fn a_bingham_fits_uncertainty_covers_known_errors_through_the_end_loss() {
-        let ch = Channel {
-            second_length_m: Some(2.0),
-            ..wide()
-        };
+        let (tau, m) = (3.0, 0.03);
+        let ch = yield_plan_channel();
         let table = duct::table(ch.alpha()).unwrap();
         let hb = cheap_hb_table();
-        let (tau, m) = (3.0, 0.03);
-        let h = ch.h();
-        let (l1, l2) = (ch.length_m, 2.0);
-        // Per opening, as the simulated rig gives them (its standard errors
-        // averaged over 60 seeds): the gradient, and gauges 2, 5 and 7's
-        // standard errors (the line's noise scales with its pressure; gauge
-        // 5, shared, makes the drops anti-correlated); two points each.
-        let design = [
-            (47.8e3, 140.0, 50.5, 12.0),
-            (47.1e3, 141.0, 54.6, 12.0),
-            (46.1e3, 138.0, 55.6, 15.0),
-            (44.5e3, 141.0, 54.8, 23.0),
-            (41.7e3, 141.0, 64.4, 20.0),
-            (36.8e3, 139.0, 72.8, 33.0),
-            (27.3e3, 139.0, 90.3, 64.0),
-            (9.1e3, 141.0, 126.0, 115.0),
-        ];
-        let rows: Vec<(f64, [f64; 3])> = design
-            .iter()
-            .flat_map(|&(g, s2, s5, s7)| [(g, [s2, s5, s7]); 2])
-            .collect();
-        let flows: Vec<f64> = rows
-            .iter()
-            .map(|&(g, _)| h.powi(3) * (g * h / m) * hb.flux(1.0, tau / (g * h)).unwrap())
-            .collect();
-        // End loss per channel about 240 Pa at the largest flow; the flow
-        // meter's standard error 0.05 %.
-        let q_max = flows.iter().copied().fold(0.0, f64::max);
-        let c = 240.0 / (q_max * q_max);
-        let sq = 5e-4;
         let mut rng = device_sim::rng::Rng::new(7);
         let (mut z_tau, mut z_m) = (Vec::new(), Vec::new());
         let (mut cover_tau, mut cover_m) = (0, 0);
         let runs = 300;
         for _ in 0..runs {
-            let pts: Vec<Point> = rows
-                .iter()
-                .zip(&flows)
-                .map(|(&(g, [s2, s5, s7]), &q)| {
-                    let (n2, n5, n7) = (rng.normal() * s2, rng.normal() * s5, rng.normal() * s7);
-                    Point {
-                        flow_m3_s: q * (1.0 + sq * rng.normal()),
-                        dp_pa: g * l1 + c * q * q + n2 - n5,
-                        dp2_pa: Some(g * l2 + c * q * q + n5 - n7),
-                        sems: Some(PointSems {
-                            flow_m3_s: sq * q,
-                            dp_pa: s2.hypot(s5),
-                            dp2_pa: s5.hypot(s7),
-                            dp_dp2_cov_pa2: -s5 * s5,
-                        }),
-                    }
-                })
-                .collect();
+            let pts = bingham_yield_plan_points(&mut rng);
             let f = fit_with_yield(&ch, &pts, &table, Some(hb), &FitOptions::default()).unwrap();
             assert_eq!(f.model, Model::Bingham, "{f:?}");
             let t = f.yield_stress_pa.unwrap();
@@ -1856,6 +1831,98 @@ mod tests {
             let rate = c as f64 / runs as f64;
             assert!((0.92..=0.98).contains(&rate), "{what}: {c} of {runs}");
         }
+    }
+
+    /// Stated errors of zero (valid input) on one point, or NaN on one,
+    /// neither panic nor give an endless or NaN interval: a zero end error
+    /// is left out of the ends' Birge ratio, and errors that do not
+    /// propagate fall back to the residual-scatter estimate.
+    #[test]
+    fn zero_or_nan_stated_errors_keep_the_yield_stress_interval_finite() {
+        let ch = yield_plan_channel();
+        let table = duct::table(ch.alpha()).unwrap();
+        let hb = cheap_hb_table();
+        let base = bingham_yield_plan_points(&mut device_sim::rng::Rng::new(3));
+        let f0 = fit_with_yield(&ch, &base, &table, Some(hb), &FitOptions::default()).unwrap();
+        let u0 = f0.yield_stress_std_pa.unwrap();
+        for bad in [0.0, f64::NAN] {
+            let mut pts = base.clone();
+            pts[3].sems = Some(PointSems {
+                flow_m3_s: bad,
+                dp_pa: bad,
+                dp2_pa: bad,
+                dp_dp2_cov_pa2: bad,
+            });
+            let f = fit_with_yield(&ch, &pts, &table, Some(hb), &FitOptions::default()).unwrap();
+            let u = f.yield_stress_std_pa.unwrap();
+            let (lo, hi) = f.yield_stress_ci95.unwrap();
+            assert!(lo.is_finite() && hi.is_finite() && lo < hi, "{bad}: {f:?}");
+            // Within a factor of three of the clean fit's: no blow-up.
+            assert!(u > u0 / 3.0 && u < 3.0 * u0, "{bad}: u {u} against {u0}");
+        }
+    }
+
+    /// The two-channel rig of the yield-stress scenes (2 × 4 mm, 4 m and
+    /// 2 m in series).
+    fn yield_plan_channel() -> Channel {
+        Channel {
+            second_length_m: Some(2.0),
+            ..wide()
+        }
+    }
+
+    /// One yield-plan interval of a Bingham mud (τy 3 Pa, 0.03 Pa·s) on
+    /// [`yield_plan_channel`], with Gaussian errors exactly as stated.
+    /// Per opening, as the simulated rig gives them (its standard errors
+    /// averaged over 60 seeds): the gradient, and gauges 2, 5 and 7's
+    /// standard errors (the line's noise scales with its pressure; gauge 5,
+    /// shared, makes the drops anti-correlated); two points each. End loss
+    /// per channel about 240 Pa at the largest flow; the flow meter's
+    /// standard error 0.05 %.
+    fn bingham_yield_plan_points(rng: &mut device_sim::rng::Rng) -> Vec<Point> {
+        let ch = yield_plan_channel();
+        let hb = cheap_hb_table();
+        let (tau, m) = (3.0, 0.03);
+        let h = ch.h();
+        let (l1, l2) = (ch.length_m, 2.0);
+        let design = [
+            (47.8e3, 140.0, 50.5, 12.0),
+            (47.1e3, 141.0, 54.6, 12.0),
+            (46.1e3, 138.0, 55.6, 15.0),
+            (44.5e3, 141.0, 54.8, 23.0),
+            (41.7e3, 141.0, 64.4, 20.0),
+            (36.8e3, 139.0, 72.8, 33.0),
+            (27.3e3, 139.0, 90.3, 64.0),
+            (9.1e3, 141.0, 126.0, 115.0),
+        ];
+        let rows: Vec<(f64, [f64; 3])> = design
+            .iter()
+            .flat_map(|&(g, s2, s5, s7)| [(g, [s2, s5, s7]); 2])
+            .collect();
+        let flows: Vec<f64> = rows
+            .iter()
+            .map(|&(g, _)| h.powi(3) * (g * h / m) * hb.flux(1.0, tau / (g * h)).unwrap())
+            .collect();
+        let q_max = flows.iter().copied().fold(0.0, f64::max);
+        let c = 240.0 / (q_max * q_max);
+        let sq = 5e-4;
+        rows.iter()
+            .zip(&flows)
+            .map(|(&(g, [s2, s5, s7]), &q)| {
+                let (n2, n5, n7) = (rng.normal() * s2, rng.normal() * s5, rng.normal() * s7);
+                Point {
+                    flow_m3_s: q * (1.0 + sq * rng.normal()),
+                    dp_pa: g * l1 + c * q * q + n2 - n5,
+                    dp2_pa: Some(g * l2 + c * q * q + n5 - n7),
+                    sems: Some(PointSems {
+                        flow_m3_s: sq * q,
+                        dp_pa: s2.hypot(s5),
+                        dp2_pa: s5.hypot(s7),
+                        dp_dp2_cov_pa2: -s5 * s5,
+                    }),
+                }
+            })
+            .collect()
     }
 
     #[test]
