@@ -544,6 +544,17 @@ impl YieldData<'_> {
     }
 }
 
+/// How one point's gradient `G` was formed from its drops.
+#[derive(Debug, Clone, Copy)]
+enum GradientPath {
+    /// Both drops less the fitted end losses, over both channels' length.
+    BothLessEnds { length_m: f64 },
+    /// The difference of the drops, over the channels' difference in length.
+    Difference { length_m: f64 },
+    /// The first drop alone, over the first channel.
+    FirstDrop,
+}
+
 /// How each point's measured errors reach the `ln G` a fit sees: the first
 /// derivatives for propagating the points' standard errors through the
 /// whole estimate, end-loss fit included ([`YieldData::propagated_variances`]).
@@ -932,24 +943,34 @@ pub fn fit_with_yield(
     }
     // Each point's variance of ln G from its drops (by the path its G took
     // above) and of ln Q; none unless every point has standard errors.
+    let g_paths: Vec<GradientPath> = points
+        .iter()
+        .zip(&by_difference)
+        .map(|(p, &by_difference)| match (two, p.dp2_pa, end_fit) {
+            (Some(l2), Some(_), Some(_)) => GradientPath::BothLessEnds {
+                length_m: channel.length_m + l2,
+            },
+            (Some(l2), Some(_), None) if by_difference => GradientPath::Difference {
+                length_m: channel.length_m - l2,
+            },
+            _ => GradientPath::FirstDrop,
+        })
+        .collect();
     let var_ln: Option<Vec<(f64, f64)>> = points
         .iter()
         .zip(&grads)
-        .zip(&by_difference)
-        .map(|((p, g), &by_difference)| {
+        .zip(&g_paths)
+        .map(|((p, g), path)| {
             let e = p.sems?;
             let (v1, v2, cov) = (e.dp_pa.powi(2), e.dp2_pa.powi(2), e.dp_dp2_cov_pa2);
-            let var_drop = match (two, p.dp2_pa, end_fit) {
-                // G from both drops less the fitted end losses.
-                (Some(l2), Some(_), Some(_)) => {
-                    (v1 + v2 + 2.0 * cov) / (g * (channel.length_m + l2)).powi(2)
+            let var_drop = match *path {
+                GradientPath::BothLessEnds { length_m } => {
+                    (v1 + v2 + 2.0 * cov) / (g * length_m).powi(2)
                 }
-                // G from the difference of the drops.
-                (Some(l2), Some(_), None) if by_difference => {
-                    (v1 + v2 - 2.0 * cov) / (g * (channel.length_m - l2)).powi(2)
+                GradientPath::Difference { length_m } => {
+                    (v1 + v2 - 2.0 * cov) / (g * length_m).powi(2)
                 }
-                // G from the first drop alone.
-                _ => v1 / p.dp_pa.powi(2),
+                GradientPath::FirstDrop => v1 / p.dp_pa.powi(2),
             };
             let var_flow = (e.flow_m3_s / p.flow_m3_s).powi(2);
             (var_drop.is_finite() && var_drop >= 0.0 && var_flow.is_finite())
@@ -998,15 +1019,17 @@ pub fn fit_with_yield(
                 })
                 .collect()
         });
-        let per_point = points.iter().zip(&grads).zip(&by_difference);
-        let dy_dd = per_point
-            .map(|((p, g), &by_difference)| match (two, p.dp2_pa, end_fit) {
-                (Some(l2), Some(_), Some(_)) => [1.0 / (g * (l1 + l2)); 2],
-                (Some(l2), Some(_), None) if by_difference => {
-                    let d = 1.0 / (g * (l1 - l2));
+        let dy_dd = points
+            .iter()
+            .zip(&grads)
+            .zip(&g_paths)
+            .map(|((p, g), path)| match *path {
+                GradientPath::BothLessEnds { length_m } => [1.0 / (g * length_m); 2],
+                GradientPath::Difference { length_m } => {
+                    let d = 1.0 / (g * length_m);
                     [d, -d]
                 }
-                _ => [1.0 / p.dp_pa, 0.0],
+                GradientPath::FirstDrop => [1.0 / p.dp_pa, 0.0],
             })
             .collect();
         let var = points
