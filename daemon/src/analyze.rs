@@ -4,16 +4,16 @@
 //! already zero- and kinetic-energy-uncorrected, i.e. as `p8 − p11`), and
 //! optionally `flow_sem_m3_s` and `dp_sem_pa`, the standard errors of each
 //! step's means. The fit and model choice are the station's
-//! ([`crate::tube_fit`]): with the standard errors, the nested tests and the
+//! ([`rheo_core::tube_fit`]): with the standard errors, the nested tests and the
 //! misfit test use them; without, the residual scatter of the fit stands in
 //! for the noise (an uncertainty needs a degree of freedom left), and a
 //! scatter over 1 % of the rate is a misfit. A row with `flow_m3_s = 0` is a
 //! pressure at which the mud did not flow: a lower bound on its yield stress.
 
-use crate::config::StationConfig;
-use crate::record::Flag;
-use crate::rheology::{self, FlowCurveSetup, StepMeans, TubeGeometry};
-use crate::tube_fit::Model;
+use rheo_core::config::StationConfig;
+use rheo_core::record::Flag;
+use rheo_core::rheology::{self, FlowCurveSetup, StepMeans, TubeGeometry};
+use rheo_core::tube_fit::Model;
 use serde::Serialize;
 
 /// Why an analysis could not be made.
@@ -174,7 +174,7 @@ pub fn parse_csv(path: &str, text: &str) -> Result<Vec<StepMeans>, AnalyzeError>
 pub fn parse_helical_csv(
     path: &str,
     text: &str,
-) -> Result<Vec<crate::helical_fit::Point>, AnalyzeError> {
+) -> Result<Vec<rheo_core::helical_fit::Point>, AnalyzeError> {
     let rows = parse_table(
         path,
         text,
@@ -215,7 +215,7 @@ pub fn parse_helical_csv(
                         "|dp_dp2_cov_pa2| must not exceed dp_sem_pa · dp2_sem_pa".into(),
                     ));
                 }
-                Some(crate::helical_fit::PointSems {
+                Some(rheo_core::helical_fit::PointSems {
                     flow_m3_s: q,
                     dp_pa: p,
                     dp2_pa: p2,
@@ -228,7 +228,7 @@ pub fn parse_helical_csv(
                 ))
             }
         };
-        pts.push(crate::helical_fit::Point {
+        pts.push(rheo_core::helical_fit::Point {
             flow_m3_s: r[0].unwrap_or(0.0),
             dp_pa: r[1].unwrap_or(0.0),
             dp2_pa: r[2],

@@ -8,11 +8,11 @@
 //! The fit is `calibration`'s, the file `calibration_file`'s; this module
 //! holds the run and its options.
 
-use crate::calibration::{Calibration, CalibrationRun, ReferenceFluid};
-use crate::harness::{Event, Harness};
-use crate::multi::{AnyStation, StationSet};
-use crate::record::CalibrationOutcome;
-use crate::station::{OperatorCommand, Station};
+use rheo_core::calibration::{Calibration, CalibrationRun, ReferenceFluid};
+use rheo_core::harness::{Event, Harness};
+use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::record::CalibrationOutcome;
+use rheo_core::station::{OperatorCommand, Station};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -24,10 +24,10 @@ pub enum CalibrateError {
     Demo(#[from] crate::demo::DemoError),
     /// The station's configuration is not valid.
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] rheo_core::config::ConfigError),
     /// The calibration cannot be run as asked.
     #[error(transparent)]
-    Request(#[from] crate::calibration::RequestError),
+    Request(#[from] rheo_core::calibration::RequestError),
     /// An option is out of range or missing.
     #[error("{0}")]
     Option(String),
@@ -86,9 +86,9 @@ pub fn calibrate_scene(opts: &SceneCalibration) -> Result<(Calibration, PathBuf)
                 .into(),
         ));
     }
-    let base = crate::demo::station_config_for(&scene, 0);
+    let base = rheo_core::harness::station_config_for(&scene, 0);
     let (cfg, fluid, cycles) =
-        crate::calibration::configure(base, opts.fluid, opts.cycles, opts.oil_viscosity_pa_s)?;
+        rheo_core::calibration::configure(base, opts.fluid, opts.cycles, opts.oil_viscosity_pa_s)?;
     let cal = run_calibration(&scene, cfg, fluid, cycles, opts.at.clone())?;
     let path = crate::calibration_file::store(&opts.data_dir, &cal)?;
     Ok((cal, path))
@@ -99,7 +99,7 @@ pub fn calibrate_scene(opts: &SceneCalibration) -> Result<(Calibration, PathBuf)
 /// fitted (`at`: the shell's timestamp). Stores nothing.
 pub fn run_calibration(
     scene: &device_sim::Scene,
-    cfg: crate::config::StationConfig,
+    cfg: rheo_core::config::StationConfig,
     fluid: ReferenceFluid,
     cycles: u32,
     at: String,

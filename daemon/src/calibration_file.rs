@@ -4,7 +4,7 @@
 //! atomically (a temporary file, fsync, rename, fsync of the directory).
 //! The values and the fit are `calibration`'s.
 
-use crate::calibration::Calibration;
+use rheo_core::calibration::Calibration;
 use std::path::{Path, PathBuf};
 
 /// Why a calibration file cannot be used.
@@ -129,7 +129,7 @@ pub fn store(data_dir: &Path, cal: &Calibration) -> Result<PathBuf, CalibrationF
 /// values when there is a usable file, else the nominal ones, with the
 /// error logged naming the file (never a panic). Returns the error, if any.
 pub fn load_into(
-    station: &mut crate::station::Station,
+    station: &mut rheo_core::station::Station,
     data_dir: &Path,
 ) -> Option<CalibrationFileError> {
     let cfg = station.config();
@@ -154,7 +154,7 @@ pub fn load_into(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::calibration::ReferenceFluid;
+    use rheo_core::calibration::ReferenceFluid;
 
     fn cal(station: &str) -> Calibration {
         Calibration {

@@ -1,39 +1,22 @@
-//! `rheod`: the on-line drilling-fluid rheology station.
+//! `rheod`: the shell and the service around the `rheo-core` stations.
 //!
-//! - [`station`]: the Marsh-funnel station core, a sans-I/O state machine;
-//! - [`multi`]: several stations on one bus;
-//! - [`rheology`], [`steady`]: the maths, pure functions;
-//! - [`config`], [`record`]: what goes in and what comes out;
-//! - [`harness`]: stations and the simulated rig on an in-process bus with
-//!   simulated time; [`demo`] and [`analyze`] are the CLI's subcommands.
+//! - [`run`]: `rheod run`, the tokio loop: one `select!` over the bus, the
+//!   stations' deadline, operator commands and shutdown;
+//! - [`service`]: what runs beside the loop: the record store, HTTP and the
+//!   status page, WITS0, sd_notify, metrics, the config check;
+//! - [`calibration_file`], [`calibrate`]: the tube calibration's files and
+//!   `rheod calibrate --scene`'s run (feature `sim`);
+//! - [`demo`] (feature `sim`): the service against the in-process simulated
+//!   rig; [`analyze`]: the offline analysis of a step table.
 //!
-//! The I/O shells (SocketCAN, HTTP, systemd) sit around these cores and are
-//! the only code that touches sockets or the clock.
+//! What it must not do: hold a station's logic (that is `rheo-core`'s) or
+//! block the loop that drives valves on disk or network I/O.
 
 pub mod analyze;
+#[cfg(feature = "sim")]
 pub mod calibrate;
-pub mod calibration;
 pub mod calibration_file;
-pub mod config;
+#[cfg(feature = "sim")]
 pub mod demo;
-pub mod duct;
-pub(crate) mod duct_grid;
-pub mod duct_hb;
-pub mod harness;
-pub mod helical;
-pub mod helical_fit;
-pub mod multi;
-pub mod record;
-pub mod rheology;
 pub mod run;
 pub mod service;
-pub mod station;
-pub mod stats;
-pub mod steady;
-pub mod step_plan;
-pub mod temperature;
-pub mod tube_fit;
-
-pub use config::StationConfig;
-pub use multi::StationSet;
-pub use station::{OperatorCommand, Output, Station};

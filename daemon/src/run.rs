@@ -7,7 +7,7 @@
 //! line. On shutdown every station is aborted to its safe state and the safe
 //! commands are sent before the loop returns.
 //!
-//! The helical stations' yield-stress tables ([`crate::duct_hb`], 4–93 s of
+//! The helical stations' yield-stress tables ([`rheo_core::duct_hb`], 4–93 s of
 //! CPU each) are built on a background thread started with the loop, at the
 //! lowest scheduling priority so the loop keeps its latency; each table goes
 //! to the stations through a channel when it is ready. Start-up is not held
@@ -16,13 +16,13 @@
 //! This module owns the run configuration (the TOML file) and the loop; it
 //! must not hold station logic — that lives in the cores.
 
-use crate::config::{ConfigError, StationConfig};
-use crate::helical::{HelicalConfig, HelicalError, HelicalStation};
-use crate::multi::{AnyStation, StationSet};
-use crate::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
 use crate::service::{HttpConfig, StoreConfig, WitsConfig};
-use crate::station::{OperatorCommand, Output, Station};
 use protocol::CanFrame;
+use rheo_core::config::{ConfigError, StationConfig};
+use rheo_core::helical::{HelicalConfig, HelicalError, HelicalStation};
+use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
+use rheo_core::station::{OperatorCommand, Output, Station};
 use serde::{Deserialize, Serialize};
 use std::future::Future;
 use std::io::Write;
@@ -306,7 +306,7 @@ pub struct Control {
     /// What to do.
     pub command: OperatorCommand,
     /// With `Start`: run the cycles as a calibration (Marsh stations).
-    pub calibrate: Option<crate::calibration::CalibrateRequest>,
+    pub calibrate: Option<rheo_core::calibration::CalibrateRequest>,
     /// `Ok` once applied, `Err` naming an unknown station.
     pub reply: tokio::sync::oneshot::Sender<Result<(), String>>,
 }
@@ -329,6 +329,21 @@ struct EventLine<'a, T: Serialize> {
     id: Option<i64>,
     #[serde(flatten)]
     body: &'a T,
+}
+
+/// One stdout line of a record, of `rheod run` and of the demo: the kind
+/// (`cycle`, `interval`), the record's own fields, and, in the demo, what the
+/// sim knows under `truth`.
+#[derive(Debug, Serialize)]
+pub struct RecordLine<'a, R, T> {
+    /// `cycle` or `interval`.
+    pub record: &'static str,
+    /// The cycle or interval record.
+    #[serde(flatten)]
+    pub body: &'a R,
+    /// What the sim knows (none outside the demo).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub truth: Option<T>,
 }
 
 /// The JSON-lines sink: one line per report on `W` (stdout), flushed.
@@ -390,12 +405,12 @@ impl<W: Write> JsonLines<W> {
             #[serde(skip_serializing_if = "Option::is_none")]
             id: Option<i64>,
             #[serde(flatten)]
-            line: crate::demo::DemoLine<'a, B, ()>,
+            line: RecordLine<'a, B, ()>,
         }
         let id = self.next_id.take();
         self.line(&Line {
             id,
-            line: crate::demo::DemoLine {
+            line: RecordLine {
                 record: kind,
                 body,
                 truth: None::<()>,
@@ -489,7 +504,7 @@ async fn next_control(rx: &mut Option<tokio::sync::mpsc::Receiver<Control>>) -> 
 }
 
 type HbTableResult =
-    Result<std::sync::Arc<crate::duct_hb::HbFluxTable>, crate::duct_hb::DuctHbError>;
+    Result<std::sync::Arc<rheo_core::duct_hb::HbFluxTable>, rheo_core::duct_hb::DuctHbError>;
 
 /// Build the yield-stress tables for `alphas` on one background thread, at
 /// the lowest priority, each sent on as soon as it is built. The thread is
@@ -511,7 +526,7 @@ pub(crate) fn spawn_hb_tables(
             let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
             for alpha in alphas {
                 let t0 = std::time::Instant::now();
-                let table = crate::duct_hb::table(alpha);
+                let table = rheo_core::duct_hb::table(alpha);
                 tracing::info!(
                     alpha,
                     took_s = t0.elapsed().as_secs_f64(),
@@ -1004,5 +1019,52 @@ mod tests {
         // A timer does move it: no frame may be timed before a call made.
         let timer = clock.now();
         assert!(clock.frame_time(Some(queued)) >= timer);
+    }
+
+    /// The keys as a config file gives them: `[marsh.calibration]` under a
+    /// station, the old `entrance_loss_k` an override of the total, bad
+    /// values named by their key.
+    #[test]
+    fn the_config_keys_parse_and_check_by_name() {
+        let cfg = crate::run::RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\nk_entrance = 0.4\n\
+             [marsh.calibration]\nfluid = \"oil\"\ncycles = 3\noil_viscosity_pa_s = 0.05\n\
+             at_start = true\n",
+        )
+        .unwrap();
+        let m = &cfg.marsh[0];
+        assert_eq!(
+            m.calibration.fluid,
+            rheo_core::calibration::ReferenceFluid::Oil
+        );
+        assert_eq!(m.calibration.cycles, 3);
+        assert!(m.calibration.at_start);
+        assert_eq!(
+            m.end_loss(),
+            rheo_core::rheology::EndLoss::Developed {
+                k_entrance: 0.4,
+                k_entrance_std: 0.2
+            }
+        );
+        let old = rheo_core::config::StationConfig {
+            entrance_loss_k: Some(1.1),
+            ..rheo_core::config::StationConfig::default()
+        };
+        assert_eq!(
+            old.end_loss(),
+            rheo_core::rheology::EndLoss::Total {
+                k: 1.1,
+                k_std: 0.05
+            }
+        );
+        let bad = crate::run::RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n[marsh.calibration]\ncycles = 0\n",
+        );
+        let e = bad.unwrap_err().to_string();
+        assert!(e.contains("calibration.cycles"), "{e}");
+        let unknown = crate::run::RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n[marsh.calibration]\nfluids = \"oil\"\n",
+        );
+        assert!(unknown.unwrap_err().to_string().contains("fluids"));
     }
 }

@@ -208,7 +208,7 @@ fn model_helical_is_the_newtonian_series_for_n_1() {
         String::from_utf8_lossy(&out.stderr)
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let f = rheod::duct::newtonian_flux(0.5);
+    let f = rheo_core::duct::newtonian_flux(0.5);
     let expect = 0.002f64.powi(3) * (1000.0 * 0.002 / 0.01) * f;
     let q = v["flow_m3_s"].as_f64().unwrap();
     assert!((q / expect - 1.0).abs() < 1e-4, "{q} vs {expect}");
@@ -292,7 +292,7 @@ fn model_helical_with_a_yield_stress_uses_the_herschel_bulkley_duct() {
 fn analyze_helical_fits_points_and_reports_failures() {
     let dir = std::env::temp_dir().join(format!("rheod-helical-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let table = rheod::duct::table(0.25).unwrap();
+    let table = rheo_core::duct::table(0.25).unwrap();
     let h: f64 = 0.002;
     let mut text = String::from("flow_m3_s,dp_pa\n");
     for i in 0..10 {

@@ -2,8 +2,8 @@
 //! sweep, `cargo bench -p rheod --bench sweep`) is what rheod uses when a
 //! config is silent: every key in the README's block must equal the default.
 
-use rheod::helical::HelicalConfig;
-use rheod::StationConfig;
+use rheo_core::helical::HelicalConfig;
+use rheo_core::StationConfig;
 
 const README: &str = include_str!("../../README.md");
 

@@ -3,10 +3,10 @@
 use device_sim::fault::{Fault, FaultKind};
 use device_sim::Scene;
 use protocol::{Component, StationSlot};
-use rheod::demo::station_config_for;
-use rheod::harness::{Event, Harness};
-use rheod::record::{CycleRecord, FaultRecord};
-use rheod::{OperatorCommand, StationConfig};
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::record::{CycleRecord, FaultRecord};
+use rheo_core::{OperatorCommand, StationConfig};
 use std::time::Duration;
 
 /// Slot 0.

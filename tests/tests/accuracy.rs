@@ -1,10 +1,10 @@
 //! Done-when figures of issue 2: the demo's cycles against the sim's truth.
 
 use device_sim::Scene;
+use rheo_core::harness::truth;
+use rheo_core::record::Flag;
+use rheo_core::tube_fit::Model;
 use rheo_integration_tests::{run_cycles, started};
-use rheod::demo::truth;
-use rheod::record::Flag;
-use rheod::tube_fit::Model;
 
 fn check_newtonian(scene_name: &str) {
     let scene = Scene::load(scene_name).unwrap();
@@ -182,9 +182,9 @@ fn stated_uncertainty_is_calibrated_across_random_instrument_errors() {
 #[test]
 fn steps_too_close_to_tell_n_apart_are_reported_as_such() {
     let scene = Scene::load("oil").unwrap();
-    let cfg = rheod::StationConfig {
+    let cfg = rheo_core::StationConfig {
         fill_steps_pa: vec![20_000.0, 20_100.0],
-        ..rheod::demo::station_config_for(&scene, 0)
+        ..rheo_core::harness::station_config_for(&scene, 0)
     };
     let mut h = rheo_integration_tests::started_with(&scene, cfg);
     let r = &run_cycles(&mut h, 1, 600)[0];
@@ -201,9 +201,9 @@ fn turbulent_steps_are_flagged() {
     // stays under 2100, so the station must see turbulence in the flow curve:
     // Δp rising faster than Q, n' ≈ 1.75.
     let scene = Scene::load("water").unwrap();
-    let cfg = rheod::StationConfig {
+    let cfg = rheo_core::StationConfig {
         fill_steps_pa: vec![8_000.0, 20_000.0],
-        ..rheod::demo::station_config_for(&scene, 0)
+        ..rheo_core::harness::station_config_for(&scene, 0)
     };
     let mut h = rheo_integration_tests::started_with(&scene, cfg);
     let r = &run_cycles(&mut h, 1, 600)[0];
@@ -222,9 +222,9 @@ fn turbulent_steps_are_flagged() {
 #[test]
 fn a_single_step_gives_viscosity_but_no_flow_curve() {
     let scene = Scene::load("oil").unwrap();
-    let cfg = rheod::StationConfig {
+    let cfg = rheo_core::StationConfig {
         fill_steps_pa: vec![20_000.0],
-        ..rheod::demo::station_config_for(&scene, 0)
+        ..rheo_core::harness::station_config_for(&scene, 0)
     };
     let mut h = rheo_integration_tests::started_with(&scene, cfg);
     let r = &run_cycles(&mut h, 1, 600)[0];

@@ -5,9 +5,9 @@
 //! when the bus returns the station starts a clean cycle by itself.
 
 use device_sim::Scene;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::record::{Interlock, PhaseName};
 use rheo_integration_tests::{assert_safe, run_cycles, slot0, started};
-use rheod::harness::{Event, Harness};
-use rheod::record::{Interlock, PhaseName};
 use std::time::Duration;
 
 fn run_to_phase(h: &mut Harness, phase: PhaseName, limit_s: u64) {
@@ -70,7 +70,11 @@ fn bus_lost_mid_fill_goes_safe_then_cycles_cleanly_when_it_returns() {
 #[test]
 fn a_station_not_cycling_does_not_start_by_itself_after_an_outage() {
     let scene = Scene::load("oil").unwrap();
-    let mut h = Harness::new(&scene, vec![rheod::demo::station_config_for(&scene, 0)]).unwrap();
+    let mut h = Harness::new(
+        &scene,
+        vec![rheo_core::harness::station_config_for(&scene, 0)],
+    )
+    .unwrap();
     h.run_until(Duration::from_secs(5));
     h.set_bus_down(true);
     h.run_until(Duration::from_secs(10));
@@ -83,14 +87,15 @@ fn a_station_not_cycling_does_not_start_by_itself_after_an_outage() {
 #[test]
 fn helical_station_abandons_its_interval_and_resumes() {
     let scene = Scene::load("helical-oil").unwrap();
-    let cfg = rheod::demo::helical_config_for(&scene, 0);
-    let st = rheod::helical::HelicalStation::new(cfg, Duration::ZERO).unwrap();
-    let set = rheod::multi::StationSet::from_stations(vec![rheod::multi::AnyStation::Helical(
-        Box::new(st),
-    )])
-    .unwrap();
+    let cfg = rheo_core::harness::helical_config_for(&scene, 0);
+    let st = rheo_core::helical::HelicalStation::new(cfg, Duration::ZERO).unwrap();
+    let set =
+        rheo_core::multi::StationSet::from_stations(vec![rheo_core::multi::AnyStation::Helical(
+            Box::new(st),
+        )])
+        .unwrap();
     let mut h = Harness::with_stations(&scene, set).unwrap();
-    h.command(rheod::station::OperatorCommand::Start);
+    h.command(rheo_core::station::OperatorCommand::Start);
     h.run_until(Duration::from_secs(20));
     h.set_bus_down(true);
     h.run_until(Duration::from_secs(30));

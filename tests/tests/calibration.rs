@@ -5,12 +5,12 @@
 //! record cites the calibration.
 
 use device_sim::Scene;
+use rheo_core::calibration::{CalibrationSource, ReferenceFluid};
+use rheo_core::harness::Harness;
+use rheo_core::harness::{station_config_for, truth};
+use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::{OperatorCommand, Station};
 use rheo_integration_tests::run_cycles;
-use rheod::calibration::{CalibrationSource, ReferenceFluid};
-use rheod::demo::{station_config_for, truth};
-use rheod::harness::Harness;
-use rheod::multi::{AnyStation, StationSet};
-use rheod::{OperatorCommand, Station};
 use std::time::Duration;
 
 /// True tube diameter of the rig, 0.5 % over the nominal 4 mm the operator
@@ -38,7 +38,7 @@ fn viscosity_error(
     scene: &Scene,
     station: Station,
     n: usize,
-) -> (f64, Vec<rheod::record::CycleRecord>) {
+) -> (f64, Vec<rheo_core::record::CycleRecord>) {
     let set = StationSet::from_stations(vec![AnyStation::Marsh(Box::new(station))]).unwrap();
     let mut h = Harness::with_stations(scene, set).unwrap();
     h.command(OperatorCommand::Start);
@@ -119,7 +119,8 @@ fn after_calibration_on_water_water_and_oil_are_within_0_3_percent() {
 fn a_calibration_takes_effect_on_the_next_cycle_without_a_restart() {
     let water = off_nominal("water");
     let cfg = station_config_for(&water, 0);
-    let run = rheod::calibration::CalibrationRun::new(&cfg, ReferenceFluid::Water, 2, "t0".into());
+    let run =
+        rheo_core::calibration::CalibrationRun::new(&cfg, ReferenceFluid::Water, 2, "t0".into());
     let mut st = Station::new(cfg, Duration::ZERO).unwrap();
     st.start_calibration(run);
     let set = StationSet::from_stations(vec![AnyStation::Marsh(Box::new(st))]).unwrap();
@@ -131,7 +132,7 @@ fn a_calibration_takes_effect_on_the_next_cycle_without_a_restart() {
         "{recs:?}"
     );
     assert!(recs[0].calibration_result.is_none());
-    let Some(rheod::record::CalibrationOutcome::Calibrated(cal)) = &recs[1].calibration_result
+    let Some(rheo_core::record::CalibrationOutcome::Calibrated(cal)) = &recs[1].calibration_result
     else {
         panic!(
             "no calibration on the second cycle: {:?}",

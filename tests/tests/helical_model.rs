@@ -1,6 +1,6 @@
 //! The daemon's flux table against the sim's independent duct solver.
 
-use rheod::duct::FluxTable;
+use rheo_core::duct::FluxTable;
 
 #[test]
 fn table_and_independent_solver_agree() {

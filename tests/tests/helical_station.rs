@@ -2,14 +2,14 @@
 
 use device_sim::fault::FaultKind;
 use device_sim::Scene;
+use rheo_core::harness::helical_config_for;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::helical::{HelicalConfig, HelicalStation};
+use rheo_core::helical_fit::Model;
+use rheo_core::multi::AnyStation;
+use rheo_core::record::{Interlock, IntervalRecord, PhaseName, SweepPlan};
+use rheo_core::{OperatorCommand, StationSet};
 use rheo_integration_tests::fault_at;
-use rheod::demo::helical_config_for;
-use rheod::harness::{Event, Harness};
-use rheod::helical::{HelicalConfig, HelicalStation};
-use rheod::helical_fit::Model;
-use rheod::multi::AnyStation;
-use rheod::record::{Interlock, IntervalRecord, PhaseName, SweepPlan};
-use rheod::{OperatorCommand, StationSet};
 use std::time::Duration;
 
 fn harness(scene: &Scene) -> Harness {

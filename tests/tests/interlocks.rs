@@ -4,12 +4,12 @@
 use device_sim::fault::FaultKind;
 use device_sim::Scene;
 use protocol::Component;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::Event;
+use rheo_core::record::{Interlock, PhaseName};
 use rheo_integration_tests::{
     assert_safe, fault_at, run_cycles, run_to_fault, started, started_with,
 };
-use rheod::demo::station_config_for;
-use rheod::harness::Event;
-use rheod::record::{Interlock, PhaseName};
 use std::time::Duration;
 
 fn oil() -> Scene {
@@ -17,7 +17,7 @@ fn oil() -> Scene {
 }
 
 /// After the trip: Faulted, and a few seconds later the valves are safe.
-fn settle_and_check(h: &mut rheod::harness::Harness, stuck: Option<Component>) {
+fn settle_and_check(h: &mut rheo_core::harness::Harness, stuck: Option<Component>) {
     assert_eq!(h.stations.stations()[0].phase(), PhaseName::Faulted);
     let t = h.now() + Duration::from_secs(3);
     h.run_until(t);
@@ -57,7 +57,7 @@ fn overfill_by_fill_timeout() {
         FaultKind::SensorStuck(Component::LevelTransmitter14),
         0.0,
     ));
-    let cfg = rheod::StationConfig {
+    let cfg = rheo_core::StationConfig {
         fill_timeout_s: 100.0,
         ..station_config_for(&scene, 0)
     };
@@ -270,7 +270,7 @@ fn operator_start_clears_a_latched_fault_and_cycling_resumes() {
     run_to_fault(&mut h, 60);
     h.run_until(Duration::from_secs(40));
     assert_eq!(h.stations.stations()[0].phase(), PhaseName::Faulted);
-    h.command(rheod::OperatorCommand::Start);
+    h.command(rheo_core::OperatorCommand::Start);
     let records = run_cycles(&mut h, 1, 300);
     assert!(records[0].fill_started_s > 40.0);
 }
@@ -283,7 +283,7 @@ fn stop_finishes_the_cycle_and_abort_is_immediate() {
         Duration::from_secs(60),
         |e| matches!(e, Event::Phase(p) if p.to == PhaseName::Fill)
     ));
-    h.command(rheod::OperatorCommand::Stop);
+    h.command(rheo_core::OperatorCommand::Stop);
     assert!(h.run_until_event(
         Duration::from_secs(300),
         |e| matches!(e, Event::Phase(p) if p.to == PhaseName::Idle)
@@ -292,12 +292,12 @@ fn stop_finishes_the_cycle_and_abort_is_immediate() {
     assert_eq!(h.records().len(), 1);
     let s = h.plant.snapshot(rheo_integration_tests::slot0()).unwrap();
     assert!(s.level_m < 0.035 && s.tank_pressure_pa < 1e3, "{s:?}");
-    h.command(rheod::OperatorCommand::Start);
+    h.command(rheo_core::OperatorCommand::Start);
     assert!(h.run_until_event(
         Duration::from_secs(60),
         |e| matches!(e, Event::Phase(p) if p.to == PhaseName::Fill)
     ));
-    h.command(rheod::OperatorCommand::Abort);
+    h.command(rheo_core::OperatorCommand::Abort);
     assert_eq!(h.stations.stations()[0].phase(), PhaseName::Idle);
     let t = h.now() + Duration::from_secs(3);
     h.run_until(t);

@@ -13,10 +13,10 @@
 //! harness bench: `cargo bench -p rheod --bench harness`.
 
 use device_sim::Scene;
-use rheod::demo::station_config_for;
-use rheod::harness::{Event, Harness};
-use rheod::record::CycleRecord;
-use rheod::OperatorCommand;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::record::CycleRecord;
+use rheo_core::OperatorCommand;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicIsize, Ordering};
 use std::time::Duration;

@@ -3,8 +3,8 @@
 //! and a helical interval each finish within seconds, and still measure.
 
 use device_sim::Scene;
-use rheod::harness::Harness;
-use rheod::multi::{AnyStation, StationSet};
+use rheo_core::harness::Harness;
+use rheo_core::multi::{AnyStation, StationSet};
 use rheod::run::RunConfig;
 use std::path::Path;
 use std::time::Duration;
@@ -19,7 +19,7 @@ fn a_quick_marsh_cycle_takes_seconds_and_measures() {
     let cfg = config();
     let scene = Scene::load("quick-oil").unwrap();
     let mut h = Harness::new(&scene, vec![cfg.marsh[0].clone()]).unwrap();
-    h.command(rheod::OperatorCommand::Start);
+    h.command(rheo_core::OperatorCommand::Start);
     let recs = rheo_integration_tests::run_cycles(&mut h, 2, 120);
     let period_s = recs[1].finished_s - recs[0].finished_s;
     println!(
@@ -42,12 +42,12 @@ fn a_quick_helical_interval_takes_seconds_and_fits() {
     let mut hc = cfg.helical[0].clone();
     hc.slot = 0;
     let scene = Scene::load("quick-helical").unwrap();
-    let st = rheod::helical::HelicalStation::new(hc, Duration::ZERO).unwrap();
+    let st = rheo_core::helical::HelicalStation::new(hc, Duration::ZERO).unwrap();
     let set = StationSet::from_stations(vec![AnyStation::Helical(Box::new(st))]).unwrap();
     let mut h = Harness::with_stations(&scene, set).unwrap();
-    h.command(rheod::OperatorCommand::Start);
+    h.command(rheo_core::OperatorCommand::Start);
     let ok = h.run_until_event(Duration::from_secs(60), |e| {
-        matches!(e, rheod::harness::Event::Interval(_))
+        matches!(e, rheo_core::harness::Event::Interval(_))
     });
     assert!(ok, "no interval in 60 s: {:?}", h.faults());
     let iv = h.intervals()[0];

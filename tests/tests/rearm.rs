@@ -8,11 +8,11 @@
 use device_sim::fault::{Fault, FaultKind};
 use device_sim::Scene;
 use protocol::Component;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::record::{Interlock, PhaseChange, PhaseName};
+use rheo_core::OperatorCommand;
 use rheo_integration_tests::{fault_at, run_cycles, run_to_fault, slot0, started, started_with};
-use rheod::demo::station_config_for;
-use rheod::harness::{Event, Harness};
-use rheod::record::{Interlock, PhaseChange, PhaseName};
-use rheod::OperatorCommand;
 use std::time::Duration;
 
 fn oil() -> Scene {
@@ -135,7 +135,7 @@ fn a_hazard_latches_though_every_instrument_is_heard() {
 fn a_start_from_faulted_with_a_start_delay_is_a_phase_change() {
     let mut scene = oil();
     scene.faults.push(blip(Component::Gauge8, 20.0, 2.0));
-    let cfg = rheod::StationConfig {
+    let cfg = rheo_core::StationConfig {
         start_delay_s: 10.0,
         rearm_max_per_hour: 0,
         ..station_config_for(&scene, 0)

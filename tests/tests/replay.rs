@@ -7,10 +7,10 @@
 
 use protocol::candump::{format_log, parse_log};
 use protocol::{CanFrame, CanId, FUNCTION_RPDO1};
-use rheod::demo::station_config_for;
-use rheod::harness::{Harness, LOG_EPOCH};
-use rheod::record::CycleRecord;
-use rheod::{OperatorCommand, Output, Station};
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::{Harness, LOG_EPOCH};
+use rheo_core::record::CycleRecord;
+use rheo_core::{OperatorCommand, Output, Station};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -38,7 +38,7 @@ fn record_cycle() -> (String, String) {
     }
     // Record through the return and vent, up to the next fill.
     let fills = |h: &Harness| {
-        h.events().iter().filter(|e| matches!(e, rheod::harness::Event::Phase(p) if p.to == rheod::record::PhaseName::Fill)).count()
+        h.events().iter().filter(|e| matches!(e, rheo_core::harness::Event::Phase(p) if p.to == rheo_core::record::PhaseName::Fill)).count()
     };
     while fills(&h) < 2 {
         h.step();
@@ -51,7 +51,7 @@ fn record_cycle() -> (String, String) {
 /// zero) into a fresh station, firing its own deadlines between them exactly
 /// as the harness does. Returns what it sent, with times, and its records.
 fn replay(
-    cfg: rheod::StationConfig,
+    cfg: rheo_core::StationConfig,
     frames: &[(Duration, CanFrame)],
     shut_down: bool,
 ) -> (Vec<(Duration, CanFrame)>, Vec<CycleRecord>) {
@@ -166,7 +166,7 @@ fn a_replay_with_canplayer_jitter_measures_the_same() {
     // pressurise under it after that).
     let weighed = |h: &Harness| {
         h.events().iter().any(
-            |e| matches!(e, rheod::harness::Event::Phase(p) if p.from == rheod::record::PhaseName::Weigh),
+            |e| matches!(e, rheo_core::harness::Event::Phase(p) if p.from == rheo_core::record::PhaseName::Weigh),
         )
     };
     while !weighed(&h) {

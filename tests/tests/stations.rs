@@ -2,10 +2,10 @@
 
 use device_sim::Scene;
 use protocol::{Message, StationSlot};
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::Harness;
+use rheo_core::{OperatorCommand, StationSet};
 use rheo_integration_tests::run_cycles;
-use rheod::demo::station_config_for;
-use rheod::harness::Harness;
-use rheod::{OperatorCommand, StationSet};
 use std::time::Duration;
 
 #[test]
@@ -42,7 +42,7 @@ fn three_staggered_stations_share_a_bus() {
         }
     }
     for r in &records {
-        let t = rheod::demo::truth(&scene.fluid, r.reference_shear_rate_1_s);
+        let t = rheo_core::harness::truth(&scene.fluid, r.reference_shear_rate_1_s);
         assert!(
             (r.viscosity_pa_s.unwrap() / t.viscosity_pa_s - 1.0).abs() < 0.01,
             "{}",
@@ -91,8 +91,8 @@ fn lost_frames_are_counted_and_the_cycle_still_measures() {
     let mut h = rheo_integration_tests::started(&scene);
     let records = run_cycles(&mut h, 2, 600);
     for r in &records {
-        assert!(r.lost_frames > 0 && r.flags.contains(&rheod::record::Flag::FramesLost));
-        let t = rheod::demo::truth(&scene.fluid, r.reference_shear_rate_1_s);
+        assert!(r.lost_frames > 0 && r.flags.contains(&rheo_core::record::Flag::FramesLost));
+        let t = rheo_core::harness::truth(&scene.fluid, r.reference_shear_rate_1_s);
         assert!((r.viscosity_pa_s.unwrap() / t.viscosity_pa_s - 1.0).abs() < 0.01);
     }
 }

@@ -10,13 +10,13 @@
 //! states*, within its uncertainty, while the mud thins by a third?
 
 use device_sim::Scene;
+use rheo_core::harness::Harness;
+use rheo_core::harness::{helical_config_for, truth};
+use rheo_core::helical::HelicalStation;
+use rheo_core::multi::AnyStation;
+use rheo_core::record::CycleRecord;
+use rheo_core::{OperatorCommand, StationSet};
 use rheo_integration_tests::{run_cycles, started};
-use rheod::demo::{helical_config_for, truth};
-use rheod::harness::Harness;
-use rheod::helical::HelicalStation;
-use rheod::multi::AnyStation;
-use rheod::record::CycleRecord;
-use rheod::{OperatorCommand, StationSet};
 use std::time::Duration;
 
 /// A value this many standard uncertainties off is wrong, not unlucky.
@@ -55,7 +55,7 @@ fn warming(scene_name: &str) -> Vec<CycleRecord> {
                 .expect("every record states its temperature"),
             r.temperature_std_c.expect("and its uncertainty"),
         );
-        assert!(!r.flags.contains(&rheod::record::Flag::NoTemperature));
+        assert!(!r.flags.contains(&rheo_core::record::Flag::NoTemperature));
         let (lo, hi) = true_range_c(&scene, r);
         assert!(
             t >= lo - GROSS_Z * s && t <= hi + GROSS_Z * s,
@@ -179,6 +179,8 @@ fn a_silent_tt26_costs_the_temperature_not_the_cycle() {
     let rs = run_cycles(&mut h, 1, 600);
     assert!(h.faults().is_empty(), "{:?}", h.faults());
     assert_eq!((rs[0].temperature_c, rs[0].temperature_std_c), (None, None));
-    assert!(rs[0].flags.contains(&rheod::record::Flag::NoTemperature));
+    assert!(rs[0]
+        .flags
+        .contains(&rheo_core::record::Flag::NoTemperature));
     assert!(rs[0].viscosity_pa_s.is_some());
 }

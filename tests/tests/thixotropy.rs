@@ -13,11 +13,11 @@
 
 use device_sim::fluid::Rheology;
 use device_sim::Scene;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::Harness;
+use rheo_core::record::CycleRecord;
+use rheo_core::OperatorCommand;
 use rheo_integration_tests::slot0;
-use rheod::demo::station_config_for;
-use rheod::harness::Harness;
-use rheod::record::CycleRecord;
-use rheod::OperatorCommand;
 use std::time::Duration;
 
 /// A breakthrough in the sim: the tube's mud, at rest for at least this

@@ -14,11 +14,11 @@
 //! uncertainties from its truth.
 
 use device_sim::Scene;
+use rheo_core::harness::truth;
+use rheo_core::record::CycleRecord;
+use rheo_core::step_plan::StepSource;
+use rheo_core::tube_fit::Model;
 use rheo_integration_tests::{run_cycles, started};
-use rheod::demo::truth;
-use rheod::record::CycleRecord;
-use rheod::step_plan::StepSource;
-use rheod::tube_fit::Model;
 
 #[derive(Default, Debug)]
 struct Tally {
@@ -99,7 +99,8 @@ fn tally(scene_name: &str, seeds: u64, cycles: usize) -> Tally {
         // The station knows its k to ± 0.05 (its config): draw the rig's
         // inlet coefficient with that spread, as the gains are drawn from
         // their accuracy.
-        scene.calibration.inlet_loss_k_std = rheod::StationConfig::default().entrance_loss_k_std;
+        scene.calibration.inlet_loss_k_std =
+            rheo_core::StationConfig::default().entrance_loss_k_std;
         let mut h = started(&scene);
         let records = run_cycles(&mut h, cycles, 400 * cycles as u64);
         for r in &records {

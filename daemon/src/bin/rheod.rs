@@ -238,7 +238,7 @@ fn now_utc() -> String {
 /// `rheod run`'s do; the one that ends the calibration ends the run.
 struct CalibrationSink {
     lines: rheod::run::JsonLines<std::io::Stdout>,
-    outcome: Option<rheod::record::CalibrationOutcome>,
+    outcome: Option<rheo_core::record::CalibrationOutcome>,
     done: std::rc::Rc<tokio::sync::Notify>,
 }
 
@@ -259,7 +259,7 @@ impl rheod::run::Sink for CalibrationSink {
 
 /// `rheod calibrate`.
 fn calibrate(args: &[String]) -> Result<(), String> {
-    use rheod::calibration::ReferenceFluid;
+    use rheo_core::calibration::ReferenceFluid;
     let f = Flags::parse(
         args,
         &[
@@ -313,14 +313,15 @@ fn calibrate(args: &[String]) -> Result<(), String> {
             .cloned()
             .ok_or(format!("no Marsh station {name:?} in the config"))?;
         let (station_cfg, fluid, cycles) =
-            rheod::calibration::configure(station_cfg, fluid, cycles, oil)
+            rheo_core::calibration::configure(station_cfg, fluid, cycles, oil)
                 .map_err(|e| e.to_string())?;
-        let mut station = rheod::Station::new(station_cfg.clone(), std::time::Duration::ZERO)
+        let mut station = rheo_core::Station::new(station_cfg.clone(), std::time::Duration::ZERO)
             .map_err(|e| e.to_string())?;
         rheod::calibration_file::load_into(&mut station, &data_dir);
-        let run = rheod::calibration::CalibrationRun::new(&station_cfg, fluid, cycles, now_utc());
+        let run =
+            rheo_core::calibration::CalibrationRun::new(&station_cfg, fluid, cycles, now_utc());
         station.start_calibration(run);
-        let set = rheod::StationSet::from_stations(vec![rheod::multi::AnyStation::Marsh(
+        let set = rheo_core::StationSet::from_stations(vec![rheo_core::multi::AnyStation::Marsh(
             Box::new(station),
         )])
         .map_err(|e| e.to_string())?;
@@ -353,11 +354,11 @@ fn calibrate(args: &[String]) -> Result<(), String> {
                 .map_err(|e| e.to_string())
         })?;
         match sink.outcome {
-            Some(rheod::record::CalibrationOutcome::Calibrated(cal)) => {
+            Some(rheo_core::record::CalibrationOutcome::Calibrated(cal)) => {
                 let path = rheod::calibration_file::store(&data_dir, &cal).map_err(|e| e.to_string())?;
                 (*cal, path)
             }
-            Some(rheod::record::CalibrationOutcome::Failed(why)) => {
+            Some(rheo_core::record::CalibrationOutcome::Failed(why)) => {
                 return Err(format!("calibration failed: {why}"))
             }
             None => return Err("calibration stopped before its cycles were in (a fault or a signal); see the log above".into()),
@@ -397,7 +398,7 @@ const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
 /// before the bus) and the one-thread runtime of the loop.
 fn stations_and_runtime(
     cfg: &RunConfig,
-) -> Result<(rheod::StationSet, tokio::runtime::Runtime), String> {
+) -> Result<(rheo_core::StationSet, tokio::runtime::Runtime), String> {
     let mut set = cfg
         .stations(std::time::Duration::ZERO)
         .map_err(|e| e.to_string())?;
@@ -405,11 +406,11 @@ fn stations_and_runtime(
     // values, said in its records), and a calibration at start if configured.
     let data_dir = cfg.data_dir();
     for s in set.stations_mut() {
-        if let rheod::multi::AnyStation::Marsh(m) = s {
+        if let rheo_core::multi::AnyStation::Marsh(m) = s {
             rheod::calibration_file::load_into(m, &data_dir);
             let c = m.config().calibration.clone();
             if c.at_start {
-                let run = rheod::calibration::CalibrationRun::new(
+                let run = rheo_core::calibration::CalibrationRun::new(
                     m.config(),
                     c.fluid,
                     c.cycles,
@@ -470,8 +471,8 @@ fn service_demo(f: &Flags) -> Result<(), String> {
         let mut plants = Vec::new();
         for s in set.stations() {
             let scene = match s {
-                rheod::multi::AnyStation::Marsh(_) => &marsh_scene,
-                rheod::multi::AnyStation::Helical(_) => &helical_scene,
+                rheo_core::multi::AnyStation::Marsh(_) => &marsh_scene,
+                rheo_core::multi::AnyStation::Helical(_) => &helical_scene,
             };
             let plant = device_sim::Plant::new(scene, &[s.slot()]);
             let ep = bus.endpoint(&[transport::Filter::slot(s.slot()), transport::Filter::NMT]);
@@ -564,7 +565,7 @@ fn run(args: &[String]) -> Result<(), String> {
                 let opts = RunOptions {
                     start: cfg.start,
                     clock_from_first_frame: replay,
-                    first_frame_lead: rheod::config::duration_s("--replay-lead", lead_s)
+                    first_frame_lead: rheo_core::config::duration_s("--replay-lead", lead_s)
                         .map_err(|e| e.to_string())?,
                 };
                 let summary = if replay {
@@ -694,7 +695,8 @@ fn run(args: &[String]) -> Result<(), String> {
             }
             // The stations' start delays are multiples of it, each bounded
             // by the config's limit on durations.
-            let stagger_max_s = rheod::config::DURATION_MAX_S / f64::from(opts.stations.max(2) - 1);
+            let stagger_max_s =
+                rheo_core::config::DURATION_MAX_S / f64::from(opts.stations.max(2) - 1);
             if !(opts.stagger_s.is_finite() && (0.0..=stagger_max_s).contains(&opts.stagger_s)) {
                 return Err(format!(
                     "--stagger must be 0 to {stagger_max_s} seconds with {} station(s)",
@@ -718,7 +720,7 @@ fn run(args: &[String]) -> Result<(), String> {
                     "--input",
                 ],
             )?;
-            let channel = rheod::helical_fit::Channel {
+            let channel = rheo_core::helical_fit::Channel {
                 height_m: f.num("--height")?.ok_or("--height is required (m)")?,
                 width_m: f.num("--width")?.ok_or("--width is required (m)")?,
                 length_m: f.num("--length")?.ok_or("--length is required (m)")?,
@@ -743,12 +745,12 @@ fn run(args: &[String]) -> Result<(), String> {
                 .to_string()
             })?;
             let points = analyze::parse_helical_csv(path, &text).map_err(|e| e.to_string())?;
-            let table = rheod::duct::table(channel.alpha()).map_err(|e| e.to_string())?;
-            let opts = rheod::helical_fit::FitOptions {
+            let table = rheo_core::duct::table(channel.alpha()).map_err(|e| e.to_string())?;
+            let opts = rheo_core::helical_fit::FitOptions {
                 density_kg_m3: density,
                 ..Default::default()
             };
-            let fit = rheod::helical_fit::fit(&channel, &points, &table, &opts)
+            let fit = rheo_core::helical_fit::fit(&channel, &points, &table, &opts)
                 .map_err(|e| e.to_string())?;
             let mut v = serde_json::to_value(&fit).map_err(|e| e.to_string())?;
             if let Some(o) = v.as_object_mut() {
@@ -799,12 +801,12 @@ fn run(args: &[String]) -> Result<(), String> {
                 }
                 let alpha = short / long;
                 let y = tau / (g * short);
-                let critical = rheod::duct_hb::critical_yield_number(alpha);
-                let est = rheod::duct_hb::flux_hb(
+                let critical = rheo_core::duct_hb::critical_yield_number(alpha);
+                let est = rheo_core::duct_hb::flux_hb(
                     n,
                     alpha,
                     y,
-                    rheod::duct_hb::HbSolverOptions::default(),
+                    rheo_core::duct_hb::HbSolverOptions::default(),
                 )
                 .map_err(|e| format!("Herschel–Bulkley duct flux (yield number {y:.4}, critical {critical:.4}): {e}"))?;
                 let flow = short.powi(3) * (g * short / m).powf(1.0 / n) * est.flux;
@@ -822,8 +824,9 @@ fn run(args: &[String]) -> Result<(), String> {
                 println!("{out}");
                 return Ok(());
             }
-            let est = rheod::duct::flux(n, short / long, rheod::duct::SolverOptions::default())
-                .map_err(|e| e.to_string())?;
+            let est =
+                rheo_core::duct::flux(n, short / long, rheo_core::duct::SolverOptions::default())
+                    .map_err(|e| e.to_string())?;
             let flow = short.powi(3) * (g * short / m).powf(1.0 / n) * est.flux;
             let out = serde_json::json!({
                 "flow_m3_s": flow,

@@ -5,7 +5,7 @@
 //! [`RunConfig::parse`]) and `rheod demo --http` (after its command-line
 //! overrides) all call [`problems`] and then [`environment_problems`]. A
 //! config that passes both builds its stations and starts without a panic
-//! (every duration is bounded: [`crate::config::duration_problem`]).
+//! (every duration is bounded: [`rheo_core::config::duration_problem`]).
 //! [`check`] and [`problems`] are pure (the caller reads the file);
 //! [`environment_problems`] looks at the file system: the data directory and
 //! the token file.
@@ -162,7 +162,7 @@ pub fn problems(cfg: &RunConfig) -> Vec<Problem> {
         let at = format!("helical[{i}]");
         for e in h.problems() {
             match e {
-                crate::helical::HelicalError::Config { field, reason } => {
+                rheo_core::helical::HelicalError::Config { field, reason } => {
                     p(format!("{at}.{field}"), reason)
                 }
                 other => p(at.clone(), other.to_string()),
@@ -534,8 +534,8 @@ mod property {
 
     #[test]
     fn a_config_that_passes_the_check_starts_without_a_panic() {
-        let marsh = toml::Table::try_from(crate::config::StationConfig::default()).unwrap();
-        let helical = toml::Table::try_from(crate::helical::HelicalConfig::default()).unwrap();
+        let marsh = toml::Table::try_from(rheo_core::config::StationConfig::default()).unwrap();
+        let helical = toml::Table::try_from(rheo_core::helical::HelicalConfig::default()).unwrap();
         let dir = std::env::temp_dir();
         let mut rng = Rng::new(14);
         let (mut passed, mut failed) = (0, 0);
@@ -600,7 +600,7 @@ mod property {
             .stations(Duration::ZERO)
             .unwrap_or_else(|e| panic!("a checked config does not build: {e}\n{text}"));
         let mut now = Duration::ZERO;
-        set.handle_command(now, crate::station::OperatorCommand::Start);
+        set.handle_command(now, rheo_core::station::OperatorCommand::Start);
         for i in 0..200 {
             while set.poll_output().is_some() {}
             let next = set

@@ -43,13 +43,13 @@
 use super::sink::{unix_now_s, Shared, Status};
 use super::store::{self, Entry};
 use crate::run::Control;
-use crate::station::OperatorCommand;
 use axum::extract::{Path, Query as UrlQuery, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
+use rheo_core::station::OperatorCommand;
 use std::collections::HashMap;
 use std::convert::Infallible;
 use std::fmt::Write as _;
@@ -1117,7 +1117,7 @@ pub fn token_matches(given: &[u8], expected: &[u8]) -> bool {
 /// with the service's clock.
 fn calibrate_request(
     query: &HashMap<String, String>,
-) -> Result<crate::calibration::CalibrateRequest, String> {
+) -> Result<rheo_core::calibration::CalibrateRequest, String> {
     if let Some(k) = query
         .keys()
         .find(|k| !matches!(k.as_str(), "fluid" | "cycles"))
@@ -1127,7 +1127,7 @@ fn calibrate_request(
     let fluid = match query.get("fluid") {
         None => None,
         Some(f) => Some(
-            crate::calibration::ReferenceFluid::parse(f)
+            rheo_core::calibration::ReferenceFluid::parse(f)
                 .ok_or(format!("fluid must be water or oil, got {f:?}"))?,
         ),
     };
@@ -1140,7 +1140,7 @@ fn calibrate_request(
                 .ok_or(format!("cycles must be 1 to 1000, got {c:?}"))?,
         ),
     };
-    Ok(crate::calibration::CalibrateRequest {
+    Ok(rheo_core::calibration::CalibrateRequest {
         fluid,
         cycles,
         at: utc(unix_now_s()),

@@ -115,8 +115,8 @@ fn default_baud() -> u32 {
     9600
 }
 
-use crate::multi::StationSet;
 use crate::run::{run_stations, RunConfig, RunOptions, RunSummary};
+use rheo_core::multi::StationSet;
 use std::future::Future;
 use std::io::Write;
 use std::sync::Arc;

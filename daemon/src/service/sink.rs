@@ -35,9 +35,9 @@ use super::store::{Entry, NewEntry, Store, StoreError, MAX_BATCH};
 use super::units::MudReport;
 use super::wits;
 use super::WitsConfig;
-use crate::multi::{AnyStation, StationSet};
 use crate::run::{JsonLines, LoopEvent, RunError, Sink};
 use protocol::{CanFrame, Message, Reading, ValvePosition};
+use rheo_core::multi::{AnyStation, StationSet};
 use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
@@ -112,7 +112,7 @@ pub struct StationStatus {
     pub compute_s: (f64, u64, f64),
     /// The tube calibration in use (Marsh stations): `nominal` or the
     /// calibration file's date, fluid, `d_eff_m` and `k_entrance`.
-    pub calibration: Option<crate::calibration::CalibrationCite>,
+    pub calibration: Option<rheo_core::calibration::CalibrationCite>,
     /// A calibration in progress: fluid, cycles in and wanted.
     pub calibrating: Option<CalibrationProgress>,
     #[serde(skip)]
@@ -123,7 +123,7 @@ pub struct StationStatus {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct CalibrationProgress {
     /// Reference fluid.
-    pub fluid: crate::calibration::ReferenceFluid,
+    pub fluid: rheo_core::calibration::ReferenceFluid,
     /// Calibration cycles in.
     pub cycles_done: usize,
     /// Calibration cycles wanted.
@@ -134,7 +134,7 @@ pub struct CalibrationProgress {
 fn calibration_status(
     s: &AnyStation,
 ) -> (
-    Option<crate::calibration::CalibrationCite>,
+    Option<rheo_core::calibration::CalibrationCite>,
     Option<CalibrationProgress>,
 ) {
     match s {
@@ -453,9 +453,9 @@ impl ServiceSink {
     /// The last cycle of a calibration: store its result as the station's
     /// calibration file (the station uses it already), on a thread of its
     /// own (the write is fsynced; the loop must not wait for it).
-    fn calibration_finished(&self, r: &crate::record::CycleRecord) {
+    fn calibration_finished(&self, r: &rheo_core::record::CycleRecord) {
         match &r.calibration_result {
-            Some(crate::record::CalibrationOutcome::Calibrated(cal)) => {
+            Some(rheo_core::record::CalibrationOutcome::Calibrated(cal)) => {
                 let (dir, cal) = (self.shared.data_dir.clone(), (**cal).clone());
                 let spawned = std::thread::Builder::new()
                     .name("calibration-file".into())
@@ -467,7 +467,7 @@ impl ServiceSink {
                     tracing::error!(error = %e, station = %r.station, "cannot start the calibration writer; calibration not stored");
                 }
             }
-            Some(crate::record::CalibrationOutcome::Failed(why)) => {
+            Some(rheo_core::record::CalibrationOutcome::Failed(why)) => {
                 tracing::error!(station = %r.station, why = %why, "calibration failed; the station keeps its calibration");
             }
             None => {}
@@ -976,8 +976,8 @@ impl Sink for ServiceSink {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::{PhaseChange, PhaseName};
     use crate::service::StoreConfig;
+    use rheo_core::record::{PhaseChange, PhaseName};
 
     fn marsh_only() -> StationSet {
         crate::run::RunConfig::parse(

@@ -21,8 +21,8 @@
 //! as [`MudReport::configured_density_kg_m3`], which `/metrics` and WITS0
 //! never send as a measurement.
 
-use crate::record::{CycleRecord, IntervalRecord};
-use crate::tube_fit::Model;
+use rheo_core::record::{CycleRecord, IntervalRecord};
+use rheo_core::tube_fit::Model;
 use serde::Serialize;
 
 /// kg/m³ per ppg.
@@ -246,9 +246,10 @@ impl MudReport {
         // A density no rest confirmed (module `station`: the station stopped
         // before its next rest) stays in the record, flagged; the exports
         // carry only what the instruments vouch for.
-        let density = r
-            .density_kg_m3
-            .filter(|_| !r.flags.contains(&crate::record::Flag::DensityUnconfirmed));
+        let density = r.density_kg_m3.filter(|_| {
+            !r.flags
+                .contains(&rheo_core::record::Flag::DensityUnconfirmed)
+        });
         MudReport {
             temperature_c: r.temperature_c,
             gel_10s_lbf_100ft2: gel_lbf(r.gel_10s_pa),
@@ -441,7 +442,7 @@ mod tests {
             interval: 1,
             started_s: 0.0,
             finished_s: 30.0,
-            sweep_plan: crate::record::SweepPlan::Default,
+            sweep_plan: rheo_core::record::SweepPlan::Default,
             model: Some(Model::PowerLaw),
             flow_behaviour_n: Some(0.6),
             flow_behaviour_n_std: None,

@@ -5,12 +5,15 @@
 //! recorded as a candump log.
 
 use crate::config::{ConfigError, StationConfig};
+use crate::helical::HelicalConfig;
 use crate::multi::StationSet;
 use crate::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
 use crate::station::{OperatorCommand, Output};
+use device_sim::fluid::{Fluid, Rheology};
 use device_sim::{Plant, Scene};
 use protocol::candump::LogRecord;
 use protocol::{CanFrame, StationSlot};
+use serde::Serialize;
 use std::time::Duration;
 
 /// The epoch the harness writes into candump logs (2025-12-12T00:00:00Z), so
@@ -292,5 +295,120 @@ impl Harness {
                 }
             })
             .collect()
+    }
+}
+
+// What an operator would configure for a scene's rig, and the fluid's true
+// values under the records' field names: shared by the demo, the benches
+// and the tests.
+
+/// The station configuration for the rig of `scene`, in slot `slot`.
+pub fn station_config_for(scene: &Scene, slot: u8) -> StationConfig {
+    let d = StationConfig::default();
+    let r = &scene.rig;
+    let hint = &scene.station;
+    StationConfig {
+        name: format!("marsh-{}", slot + 1),
+        slot,
+        // What the operator believes of the tube, else the rig's truth.
+        tube_diameter_m: hint.tube_diameter_m.unwrap_or(r.tube_diameter_m),
+        tube_length_m: hint.tube_length_m.unwrap_or(r.tube_length_m),
+        k_entrance: hint.k_entrance.unwrap_or(d.k_entrance),
+        k_entrance_std: hint.k_entrance_std.unwrap_or(d.k_entrance_std),
+        tank_area_m2: r.tank_area_m2,
+        fill_steps_pa: if scene.station.fill_steps_pa.is_empty() {
+            d.fill_steps_pa.clone()
+        } else {
+            scene.station.fill_steps_pa.clone()
+        },
+        fill_finish_pa: scene.station.fill_finish_pa,
+        // High-high sits between level sensor 17 and the tank top.
+        level_high_high_m: r.high_level_m + 0.25 * (r.tank_height_m - r.high_level_m),
+        // Low-low halfway down to the bottom from level sensor 18.
+        level_low_low_m: 0.5 * r.low_level_m,
+        ..d
+    }
+}
+
+/// The fluid's true values, under the record's field names.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Truth {
+    /// True apparent viscosity at the reference shear rate.
+    pub viscosity_pa_s: f64,
+    /// True density.
+    pub density_kg_m3: f64,
+    /// True `n` (1 for Newtonian).
+    pub flow_behaviour_n: f64,
+    /// True `K` (the viscosity for Newtonian).
+    pub consistency_k_pa_sn: f64,
+    /// True yield stress (Herschel–Bulkley), else 0.
+    pub yield_stress_pa: f64,
+}
+
+/// Truth of `fluid` at `shear_rate_1_s`.
+pub fn truth(fluid: &Fluid, shear_rate_1_s: f64) -> Truth {
+    let (n, k, ty) = match fluid.rheology {
+        Rheology::Newtonian { viscosity_pa_s } => (1.0, viscosity_pa_s, 0.0),
+        Rheology::PowerLaw {
+            consistency_k_pa_sn,
+            flow_behaviour_n,
+        } => (flow_behaviour_n, consistency_k_pa_sn, 0.0),
+        Rheology::HerschelBulkley {
+            yield_stress_pa,
+            consistency_k_pa_sn,
+            flow_behaviour_n,
+        } => (flow_behaviour_n, consistency_k_pa_sn, yield_stress_pa),
+    };
+    Truth {
+        viscosity_pa_s: fluid.apparent_viscosity_pa_s(shear_rate_1_s),
+        density_kg_m3: fluid.density_kg_m3,
+        flow_behaviour_n: n,
+        consistency_k_pa_sn: k,
+        yield_stress_pa: ty,
+    }
+}
+
+/// The station configuration for the helical rig of `scene`, in slot `slot`.
+pub fn helical_config_for(scene: &Scene, slot: u8) -> HelicalConfig {
+    let d = HelicalConfig::default();
+    let Some(hx) = &scene.helical else { return d };
+    HelicalConfig {
+        name: format!("helical-{}", slot + 1),
+        slot,
+        height_m: hx.height_m,
+        width_m: hx.width_m,
+        length_m: hx.length_m,
+        second_length_m: hx.second_length_m,
+        sweep_openings_pct: if scene.station.sweep_openings_pct.is_empty() {
+            d.sweep_openings_pct.clone()
+        } else {
+            scene.station.sweep_openings_pct.clone()
+        },
+        density_kg_m3: scene.fluid.density_kg_m3,
+        ..d
+    }
+}
+
+/// The helical fluid's true values, under the interval record's field names.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct HelicalTruth {
+    /// True `n`.
+    pub flow_behaviour_n: f64,
+    /// True `M`.
+    pub consistency_m_pa_sn: f64,
+    /// True yield stress (Bingham, Herschel–Bulkley), else 0.
+    pub yield_stress_pa: f64,
+    /// True apparent viscosity at the reference shear rate.
+    pub apparent_viscosity_pa_s: f64,
+}
+
+/// Truth of a fluid for the helical station.
+pub fn helical_truth(fluid: &Fluid, shear_rate_1_s: f64) -> HelicalTruth {
+    let t = truth(fluid, shear_rate_1_s);
+    HelicalTruth {
+        flow_behaviour_n: t.flow_behaviour_n,
+        consistency_m_pa_sn: t.consistency_k_pa_sn,
+        yield_stress_pa: t.yield_stress_pa,
+        apparent_viscosity_pa_s: t.viscosity_pa_s,
     }
 }

@@ -4,9 +4,9 @@
 //! `cargo bench -p rheod --bench harness`
 
 use device_sim::Scene;
-use rheod::demo::station_config_for;
-use rheod::harness::Harness;
-use rheod::{OperatorCommand, Station, StationSet};
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::Harness;
+use rheo_core::{OperatorCommand, Station, StationSet};
 use std::time::{Duration, Instant};
 
 fn hour(scene: &str, stations: u8) -> (Duration, usize, u64) {
@@ -62,7 +62,7 @@ fn main() {
         let mut st = Station::new(station_config_for(&scene, 0), Duration::ZERO).unwrap();
         st.handle_command(Duration::ZERO, OperatorCommand::Start);
         for r in &inputs {
-            let t = r.timestamp - rheod::harness::LOG_EPOCH;
+            let t = r.timestamp - rheo_core::harness::LOG_EPOCH;
             let _ = st.handle_frame(t, &r.frame);
             st.handle_timeout(t);
             while st.poll_output().is_some() {

@@ -5,11 +5,11 @@
 //! survey of an adaptive plan) takes no gel: its steps may not move the mud.
 
 use device_sim::Scene;
-use rheod::config::StationConfig;
-use rheod::demo::station_config_for;
-use rheod::harness::{Event, Harness};
-use rheod::record::{CycleRecord, Flag, Interlock, PhaseName};
-use rheod::OperatorCommand;
+use rheo_core::config::StationConfig;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::{Event, Harness};
+use rheo_core::record::{CycleRecord, Flag, Interlock, PhaseName};
+use rheo_core::OperatorCommand;
 use std::time::Duration;
 
 fn run(scene: &Scene, cfg: StationConfig, records: usize, limit_s: u64) -> Harness {

@@ -30,13 +30,15 @@ mod svg;
 
 use device_sim::fluid::Rheology;
 use device_sim::Scene;
-use rheod::demo::{helical_config_for, helical_truth, station_config_for, truth, HelicalTruth};
-use rheod::harness::Harness;
-use rheod::helical::{HelicalConfig, HelicalStation};
-use rheod::multi::{AnyStation, StationSet};
-use rheod::record::{IntervalRecord, SweepPlan};
-use rheod::step_plan::StepSource;
-use rheod::{OperatorCommand, StationConfig};
+use rheo_core::harness::Harness;
+use rheo_core::harness::{
+    helical_config_for, helical_truth, station_config_for, truth, HelicalTruth,
+};
+use rheo_core::helical::{HelicalConfig, HelicalStation};
+use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::record::{IntervalRecord, SweepPlan};
+use rheo_core::step_plan::StepSource;
+use rheo_core::{OperatorCommand, StationConfig};
 use std::fmt::Write as _;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;

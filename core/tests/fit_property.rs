@@ -3,8 +3,8 @@
 //! uncertainty of the truth.
 
 use device_sim::rng::Rng;
-use rheod::duct;
-use rheod::helical_fit::{
+use rheo_core::duct;
+use rheo_core::helical_fit::{
     fit, student_t_quantile, Channel, FitError, FitFlag, FitOptions, Model, Point,
 };
 

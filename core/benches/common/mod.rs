@@ -1,7 +1,7 @@
 //! What more than one bench binary needs (included with `mod common;`).
 
-use rheod::duct::FluxTable;
-use rheod::helical_fit::{Channel, Point, PointSems};
+use rheo_core::duct::FluxTable;
+use rheo_core::helical_fit::{Channel, Point, PointSems};
 
 /// One helical interval's input: 16 points of a power-law mud (n 0.5,
 /// M 0.5 Pa·sⁿ) through a 2 × 8 mm, 4-m channel, flows 1.08× apart with a

@@ -39,8 +39,8 @@
 mod peer;
 mod svg;
 
-use rheod::rheology::{FlowCurveSetup, StepMeans, TubeGeometry};
-use rheod::tube_fit::{self, Model};
+use rheo_core::rheology::{FlowCurveSetup, StepMeans, TubeGeometry};
+use rheo_core::tube_fit::{self, Model};
 use std::f64::consts::PI;
 use std::fmt::Write as _;
 use std::hint::black_box;

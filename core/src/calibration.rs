@@ -889,48 +889,4 @@ mod tests {
             .iter()
             .any(|e| e.field == "calibration.oil_viscosity_pa_s"));
     }
-
-    /// The keys as a config file gives them: `[marsh.calibration]` under a
-    /// station, the old `entrance_loss_k` an override of the total, bad
-    /// values named by their key.
-    #[test]
-    fn the_config_keys_parse_and_check_by_name() {
-        let cfg = crate::run::RunConfig::parse(
-            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\nk_entrance = 0.4\n\
-             [marsh.calibration]\nfluid = \"oil\"\ncycles = 3\noil_viscosity_pa_s = 0.05\n\
-             at_start = true\n",
-        )
-        .unwrap();
-        let m = &cfg.marsh[0];
-        assert_eq!(m.calibration.fluid, ReferenceFluid::Oil);
-        assert_eq!(m.calibration.cycles, 3);
-        assert!(m.calibration.at_start);
-        assert_eq!(
-            m.end_loss(),
-            crate::rheology::EndLoss::Developed {
-                k_entrance: 0.4,
-                k_entrance_std: 0.2
-            }
-        );
-        let old = crate::config::StationConfig {
-            entrance_loss_k: Some(1.1),
-            ..crate::config::StationConfig::default()
-        };
-        assert_eq!(
-            old.end_loss(),
-            crate::rheology::EndLoss::Total {
-                k: 1.1,
-                k_std: 0.05
-            }
-        );
-        let bad = crate::run::RunConfig::parse(
-            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n[marsh.calibration]\ncycles = 0\n",
-        );
-        let e = bad.unwrap_err().to_string();
-        assert!(e.contains("calibration.cycles"), "{e}");
-        let unknown = crate::run::RunConfig::parse(
-            "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n[marsh.calibration]\nfluids = \"oil\"\n",
-        );
-        assert!(unknown.unwrap_err().to_string().contains("fluids"));
-    }
 }

@@ -7,8 +7,8 @@
 mod common;
 mod svg;
 
-use rheod::duct::{self, FluxTable, SolverOptions};
-use rheod::helical_fit::{fit, FitOptions};
+use rheo_core::duct::{self, FluxTable, SolverOptions};
+use rheo_core::helical_fit::{fit, FitOptions};
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 

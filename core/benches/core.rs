@@ -26,11 +26,11 @@ mod common;
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use device_sim::Scene;
 use protocol::{CanFrame, Command, Component, Message, ValveCommand};
-use rheod::demo::station_config_for;
-use rheod::duct;
-use rheod::harness::LOG_EPOCH;
-use rheod::helical_fit::{fit, fit_with_yield, FitOptions, Model};
-use rheod::{OperatorCommand, Output, Station};
+use rheo_core::duct;
+use rheo_core::harness::station_config_for;
+use rheo_core::harness::LOG_EPOCH;
+use rheo_core::helical_fit::{fit, fit_with_yield, FitOptions, Model};
+use rheo_core::{OperatorCommand, Output, Station};
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -185,21 +185,21 @@ fn benches(c: &mut Criterion) {
     });
     let record = record.expect("the snapshot finishes a cycle");
     let cfg = probe.config().clone();
-    let tube = rheod::rheology::TubeGeometry {
+    let tube = rheo_core::rheology::TubeGeometry {
         diameter_m: cfg.tube_diameter_m,
         length_m: cfg.tube_length_m,
     };
-    let means: Vec<rheod::rheology::StepMeans> = record
+    let means: Vec<rheo_core::rheology::StepMeans> = record
         .steps
         .iter()
-        .map(|s| rheod::rheology::StepMeans {
+        .map(|s| rheo_core::rheology::StepMeans {
             flow_m3_s: s.flow_m3_s,
             flow_sem_m3_s: s.flow_sem_m3_s,
             dp_pa: s.dp_pa,
             dp_sem_pa: s.dp_sem_pa,
         })
         .collect();
-    let setup = rheod::rheology::FlowCurveSetup {
+    let setup = rheo_core::rheology::FlowCurveSetup {
         tube,
         density_kg_m3: record.density_kg_m3.unwrap_or(870.0),
         density_std_kg_m3: record.density_std_kg_m3.unwrap_or(1.0),
@@ -217,7 +217,7 @@ fn benches(c: &mut Criterion) {
     };
     g.bench_function("flow_curve", |b| {
         b.iter(|| {
-            rheod::rheology::flow_curve_with_end_loss(
+            rheo_core::rheology::flow_curve_with_end_loss(
                 black_box(&means),
                 black_box(&setup),
                 cfg.end_loss(),
@@ -237,7 +237,7 @@ fn benches(c: &mut Criterion) {
     });
     let (ch, pts) = sixteen_point_hb_interval();
     let table = duct::table(ch.alpha()).expect("table");
-    let hb = rheod::duct_hb::table(ch.alpha()).expect("yield-stress table");
+    let hb = rheo_core::duct_hb::table(ch.alpha()).expect("yield-stress table");
     let f = fit_with_yield(&ch, &pts, &table, Some(&hb), &opts).expect("fit");
     assert_eq!(f.model, Model::HerschelBulkley, "{f:?}");
     g.bench_function("interval_fit_hb", |b| {
@@ -253,8 +253,11 @@ fn benches(c: &mut Criterion) {
 /// apart from 15 kPa/m (yield numbers 0.06–0.17), the flows from the sim's
 /// own solver with a fixed 0–0.3 % wobble on Δp, and standard errors as in
 /// [`common::station_like_sems`].
-fn sixteen_point_hb_interval() -> (rheod::helical_fit::Channel, Vec<rheod::helical_fit::Point>) {
-    let ch = rheod::helical_fit::Channel {
+fn sixteen_point_hb_interval() -> (
+    rheo_core::helical_fit::Channel,
+    Vec<rheo_core::helical_fit::Point>,
+) {
+    let ch = rheo_core::helical_fit::Channel {
         height_m: 0.002,
         width_m: 0.004,
         length_m: 4.0,
@@ -265,7 +268,7 @@ fn sixteen_point_hb_interval() -> (rheod::helical_fit::Channel, Vec<rheod::helic
             let g = 15e3 * 1.08f64.powi(i);
             let wobble = 1.0 + 0.003 * ((i * 7919) % 13) as f64 / 13.0;
             let q = device_sim::duct_hb::flow_m3_s(0.002, 0.004, g, 5.0, 0.3, 0.6);
-            rheod::helical_fit::Point {
+            rheo_core::helical_fit::Point {
                 flow_m3_s: q,
                 dp_pa: g * 4.0 * wobble,
                 dp2_pa: None,

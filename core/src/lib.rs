@@ -1,0 +1,43 @@
+//! `rheo-core`: the stations and their maths, without I/O.
+//!
+//! What this crate owns:
+//!
+//! - [`station`]: the Marsh-funnel station core (Fig. 2.1), a sans-I/O state
+//!   machine: readings in through `handle_*`, frames, records and the next
+//!   deadline out through `poll_*`; time is an argument, never read;
+//! - [`helical`]: the helical-channel station core (Fig. 2.9);
+//! - [`multi`]: several stations on one bus;
+//! - [`rheology`], [`tube_fit`], [`step_plan`], [`steady`], [`stats`],
+//!   [`temperature`], [`calibration`]: the maths, pure functions;
+//! - [`duct`], [`duct_hb`], [`helical_fit`]: the duct-flow solver, its
+//!   tables, and the helical fit;
+//! - [`config`], [`record`]: what goes in and what comes out;
+//! - [`harness`] (feature `harness`): the stations and the simulated rig on
+//!   an in-process bus with simulated time that jumps to the next deadline.
+//!
+//! What it must not do: open a socket or a file, read the clock, spawn a
+//! thread or a task. Its dependency list (no tokio, axum or rusqlite) is the
+//! proof; the shells that do I/O are in `rheod` and `rheo-transport`.
+
+pub mod calibration;
+pub mod config;
+pub mod duct;
+pub(crate) mod duct_grid;
+pub mod duct_hb;
+#[cfg(feature = "harness")]
+pub mod harness;
+pub mod helical;
+pub mod helical_fit;
+pub mod multi;
+pub mod record;
+pub mod rheology;
+pub mod station;
+pub mod stats;
+pub mod steady;
+pub mod step_plan;
+pub mod temperature;
+pub mod tube_fit;
+
+pub use config::StationConfig;
+pub use multi::StationSet;
+pub use station::{OperatorCommand, Output, Station};
