@@ -380,7 +380,94 @@ pub enum Interlock {
     },
 }
 
+/// Which interlock tripped, without its reading: the `interlock` tag of a
+/// fault record, typed (a count by cause on `/status`, the latch's key).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InterlockKind {
+    /// [`Interlock::OverfillLevel`].
+    OverfillLevel,
+    /// [`Interlock::OverfillVolume`].
+    OverfillVolume,
+    /// [`Interlock::TankLeak`].
+    TankLeak,
+    /// [`Interlock::ReturnAgainstLine`].
+    ReturnAgainstLine,
+    /// [`Interlock::ReturnBelowLowLow`].
+    ReturnBelowLowLow,
+    /// [`Interlock::FullAfterDrain`].
+    FullAfterDrain,
+    /// [`Interlock::OverfillTimeout`].
+    OverfillTimeout,
+    /// [`Interlock::TankOverpressure`].
+    TankOverpressure,
+    /// [`Interlock::LineOverpressure`].
+    LineOverpressure,
+    /// [`Interlock::ActuatorMismatch`].
+    ActuatorMismatch,
+    /// [`Interlock::InstrumentSilent`].
+    InstrumentSilent,
+    /// [`Interlock::SensorFault`].
+    SensorFault,
+    /// [`Interlock::ChannelOverpressure`].
+    ChannelOverpressure,
+    /// [`Interlock::BusLost`].
+    BusLost,
+    /// [`Interlock::PhaseTimeout`].
+    PhaseTimeout,
+}
+
+impl InterlockKind {
+    /// The `interlock` tag of the fault record (`overfill_level`, …).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            InterlockKind::OverfillLevel => "overfill_level",
+            InterlockKind::OverfillVolume => "overfill_volume",
+            InterlockKind::TankLeak => "tank_leak",
+            InterlockKind::ReturnAgainstLine => "return_against_line",
+            InterlockKind::ReturnBelowLowLow => "return_below_low_low",
+            InterlockKind::FullAfterDrain => "full_after_drain",
+            InterlockKind::OverfillTimeout => "overfill_timeout",
+            InterlockKind::TankOverpressure => "tank_overpressure",
+            InterlockKind::LineOverpressure => "line_overpressure",
+            InterlockKind::ActuatorMismatch => "actuator_mismatch",
+            InterlockKind::InstrumentSilent => "instrument_silent",
+            InterlockKind::SensorFault => "sensor_fault",
+            InterlockKind::ChannelOverpressure => "channel_overpressure",
+            InterlockKind::BusLost => "bus_lost",
+            InterlockKind::PhaseTimeout => "phase_timeout",
+        }
+    }
+}
+
+impl std::fmt::Display for InterlockKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 impl Interlock {
+    /// Which interlock this is, without its reading.
+    pub fn kind(&self) -> InterlockKind {
+        match self {
+            Interlock::OverfillLevel { .. } => InterlockKind::OverfillLevel,
+            Interlock::OverfillVolume { .. } => InterlockKind::OverfillVolume,
+            Interlock::TankLeak { .. } => InterlockKind::TankLeak,
+            Interlock::ReturnAgainstLine { .. } => InterlockKind::ReturnAgainstLine,
+            Interlock::ReturnBelowLowLow { .. } => InterlockKind::ReturnBelowLowLow,
+            Interlock::FullAfterDrain { .. } => InterlockKind::FullAfterDrain,
+            Interlock::OverfillTimeout { .. } => InterlockKind::OverfillTimeout,
+            Interlock::TankOverpressure { .. } => InterlockKind::TankOverpressure,
+            Interlock::LineOverpressure { .. } => InterlockKind::LineOverpressure,
+            Interlock::ActuatorMismatch { .. } => InterlockKind::ActuatorMismatch,
+            Interlock::InstrumentSilent { .. } => InterlockKind::InstrumentSilent,
+            Interlock::SensorFault { .. } => InterlockKind::SensorFault,
+            Interlock::ChannelOverpressure { .. } => InterlockKind::ChannelOverpressure,
+            Interlock::BusLost { .. } => InterlockKind::BusLost,
+            Interlock::PhaseTimeout { .. } => InterlockKind::PhaseTimeout,
+        }
+    }
+
     /// The component and channel of a transient fault (`PG8 data`): an
     /// instrument silent, which re-arms once it is heard again. `None` for a
     /// hazard, which latches until the operator's start.
@@ -559,4 +646,27 @@ pub struct IntervalRecord {
     pub temperature_c: Option<f64>,
     /// Its standard uncertainty (module `temperature`).
     pub temperature_std_c: Option<f64>,
+}
+
+#[cfg(test)]
+mod interlock_kind_tests {
+    use super::*;
+
+    /// The typed kind names what the record's `interlock` tag says, for
+    /// every interlock (a new variant with a wrong name fails here).
+    #[test]
+    fn the_kind_is_the_records_tag() {
+        let all = [
+            Interlock::OverfillLevel { level_m: 1.0 },
+            Interlock::BusLost { state: "down" },
+            Interlock::SensorFault {
+                component: "PG8".into(),
+            },
+        ];
+        for i in all {
+            let v = serde_json::to_value(&i).unwrap();
+            assert_eq!(v["interlock"], i.kind().as_str(), "{i:?}");
+            assert_eq!(serde_json::to_value(i.kind()).unwrap(), v["interlock"]);
+        }
+    }
 }
