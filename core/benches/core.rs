@@ -19,7 +19,7 @@
 //!   four models fitted and chosen (16 points of a Herschel–Bulkley mud,
 //!   α = 0.5; the table is built once before, ~15 s).
 //!
-//! `cargo bench -p rheod --bench core`
+//! `cargo bench -p rheo-core --bench core`
 
 mod common;
 

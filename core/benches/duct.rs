@@ -2,7 +2,7 @@
 //! helical-interval fit. Writes `docs/duct-bench.csv` and the chart
 //! `docs/duct-speed-accuracy.svg`.
 //!
-//! `cargo bench -p rheod --bench duct`
+//! `cargo bench -p rheo-core --bench duct`
 
 mod common;
 mod svg;

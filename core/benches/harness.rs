@@ -1,7 +1,7 @@
 //! Speed figures of the core and the deterministic harness (a bench binary,
 //! no criterion: the numbers are wall-clock means over a few repetitions).
 //!
-//! `cargo bench -p rheod --bench harness`
+//! `cargo bench -p rheo-core --bench harness`
 
 use device_sim::Scene;
 use rheo_core::harness::station_config_for;

@@ -29,7 +29,7 @@
 //! the mean of the fluids' median times) and the chart `docs/hb-peer.svg` of
 //! the pooled rows.
 //!
-//! `cargo bench -p rheod --bench hb_peer` (about a minute on 2 cores);
+//! `cargo bench -p rheo-core --bench hb_peer` (about a minute on 2 cores);
 //! `HB_PEER_SEEDS=20` for a quick look.
 
 // The peer's `#[cfg(test)]` module compiles here without its `#[test]`

@@ -23,8 +23,8 @@
 //! yield-stress muds, counting the intervals after the one that learned the
 //! mud (`SWEEP_ONLY=helical-yield`; `docs/sweep-helical-yield.csv`).
 //!
-//! `cargo bench -p rheod --bench sweep` (about 4 min on 2 cores);
-//! `SWEEP_SEEDS=4 cargo bench -p rheod --bench sweep` for a quick look.
+//! `cargo bench -p rheo-core --bench sweep` (about 4 min on 2 cores);
+//! `SWEEP_SEEDS=4 cargo bench -p rheo-core --bench sweep` for a quick look.
 
 mod svg;
 

@@ -53,7 +53,7 @@
 //!   added in quadrature.
 //! - **Time** (release, 2-core VM): 8.7–11.5 µs a fit and model choice
 //!   with 0.1 % noise, 4–8 steps, 2.2–4.0 µs more with five systematic
-//!   inputs (`cargo bench -p rheod --bench hb_peer`; 89–128 µs before the
+//!   inputs (`cargo bench -p rheo-core --bench hb_peer`; 89–128 µs before the
 //!   active set, Nielsen's update and the single starts).
 
 use crate::rheology::{FlowCurveSetup, StepMeans};

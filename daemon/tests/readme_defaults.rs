@@ -1,5 +1,5 @@
 //! The recommended configuration the README states (from the period-accuracy
-//! sweep, `cargo bench -p rheod --bench sweep`) is what rheod uses when a
+//! sweep, `cargo bench -p rheo-core --bench sweep`) is what rheod uses when a
 //! config is silent: every key in the README's block must equal the default.
 
 use rheo_core::helical::HelicalConfig;

@@ -10,7 +10,7 @@
 //! Memory is counted by this test binary's allocator, with the harness
 //! draining its history, so what is counted is the stations and the plant.
 //! The speed figure (how much of a core 8,000 frames/s take) is in the
-//! harness bench: `cargo bench -p rheod --bench harness`.
+//! harness bench: `cargo bench -p rheo-core --bench harness`.
 
 use device_sim::Scene;
 use rheo_core::harness::station_config_for;
