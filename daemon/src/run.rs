@@ -522,8 +522,7 @@ pub(crate) fn spawn_hb_tables(
             // Linux: PRIO_PROCESS with who = 0 sets this thread's nice value
             // (and the table's worker threads inherit it). Failure only
             // leaves the normal priority.
-            // SAFETY: setpriority has no memory-safety preconditions.
-            let _ = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, 19) };
+            let _ = rustix::process::setpriority_process(None, 19);
             for alpha in alphas {
                 let t0 = std::time::Instant::now();
                 let table = rheo_core::duct_hb::table(alpha);

@@ -26,6 +26,7 @@
 
 use super::StoreConfig;
 use rusqlite::{params, Connection, ErrorCode, OpenFlags};
+use rustix::fs::Access;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -244,19 +245,10 @@ fn with_suffix(path: &Path, suffix: &str) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// Whether this process may `mode` (`libc::W_OK`, …) `path`: `Err` with the
-/// system's reason when not.
-fn access(path: &Path, mode: libc::c_int) -> Result<(), std::io::Error> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(path.as_os_str().as_bytes())
-        .map_err(|_| std::io::Error::from(std::io::ErrorKind::InvalidInput))?;
-    // SAFETY: `c` is a valid NUL-terminated path; access has no other
-    // preconditions.
-    if unsafe { libc::access(c.as_ptr(), mode) } == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
+/// Whether this process may `mode` (`Access::WRITE_OK`, …) `path`: `Err`
+/// with the system's reason when not.
+fn access(path: &Path, mode: Access) -> Result<(), std::io::Error> {
+    rustix::fs::access(path, mode).map_err(Into::into)
 }
 
 /// SQLite's message for `e` and, for the errors whose message names no
@@ -271,12 +263,12 @@ fn explain(path: &Path, e: &rusqlite::Error) -> String {
         Some(ErrorCode::CannotOpen) => {
             if !dir.is_dir() {
                 Some(format!("directory {} does not exist", dir.display()))
-            } else if let Err(io) = access(dir, libc::W_OK | libc::X_OK) {
+            } else if let Err(io) = access(dir, Access::WRITE_OK | Access::EXEC_OK) {
                 Some(format!("directory {}: {io}", dir.display()))
             } else if path.is_dir() {
                 Some(format!("{} is a directory", path.display()))
             } else if path.exists() {
-                access(path, libc::R_OK | libc::W_OK)
+                access(path, Access::READ_OK | Access::WRITE_OK)
                     .err()
                     .map(|io| format!("{}: {io}", path.display()))
             } else {
@@ -284,9 +276,9 @@ fn explain(path: &Path, e: &rusqlite::Error) -> String {
             }
         }
         Some(ErrorCode::ReadOnly) => {
-            if let Err(io) = access(path, libc::W_OK) {
+            if let Err(io) = access(path, Access::WRITE_OK) {
                 Some(format!("{}: {io}", path.display()))
-            } else if let Err(io) = access(dir, libc::W_OK) {
+            } else if let Err(io) = access(dir, Access::WRITE_OK) {
                 Some(format!(
                     "directory {} (SQLite writes its -wal and -shm there): {io}",
                     dir.display()
@@ -702,17 +694,8 @@ fn select(conn: &Connection, q: &Page<'_>, forward: bool) -> Result<Vec<Entry>, 
 
 /// Free bytes for unprivileged users on the file system holding `dir`.
 fn free_bytes(dir: &Path) -> Option<u64> {
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
-    // SAFETY: `c` is a valid NUL-terminated path and `st` a properly sized,
-    // zero-initialised out-parameter that statvfs fills on success.
-    unsafe {
-        let mut st: libc::statvfs = std::mem::zeroed();
-        if libc::statvfs(c.as_ptr(), &mut st) != 0 {
-            return None;
-        }
-        Some(st.f_bavail as u64 * st.f_frsize as u64)
-    }
+    let st = rustix::fs::statvfs(dir).ok()?;
+    Some(st.f_bavail.saturating_mul(st.f_frsize))
 }
 
 #[cfg(test)]
@@ -985,8 +968,7 @@ pub(crate) mod tests {
         assert!(e.contains("is a directory"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
         // A directory without write permission (root may write anywhere).
-        // SAFETY: geteuid has no preconditions.
-        if unsafe { libc::geteuid() } != 0 {
+        if !rustix::process::geteuid().is_root() {
             use std::os::unix::fs::PermissionsExt;
             std::fs::create_dir_all(&dir).unwrap();
             std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o555)).unwrap();
