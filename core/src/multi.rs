@@ -183,18 +183,23 @@ impl StationSet {
         self.decode_errors
     }
 
-    /// A frame from the bus.
-    pub fn handle_frame(&mut self, now: Duration, frame: &CanFrame) {
+    /// A frame from the bus. Returns the message it decoded to (the shell's
+    /// live readings use it: each frame is decoded once), `None` for a frame
+    /// that did not decode.
+    pub fn handle_frame(&mut self, now: Duration, frame: &CanFrame) -> Option<Message> {
         match Message::try_from(frame) {
             Ok(msg) => {
-                let Some(node) = msg.node() else { return };
-                if let Some(s) = self.stations.iter_mut().find(|s| s.slot() == node.slot) {
-                    s.handle_message(now, &msg);
+                if let Some(node) = msg.node() {
+                    if let Some(s) = self.stations.iter_mut().find(|s| s.slot() == node.slot) {
+                        s.handle_message(now, &msg);
+                    }
                 }
+                Some(msg)
             }
             Err(e) => {
                 self.decode_errors += 1;
                 tracing::debug!(%frame, error = %e, "frame ignored");
+                None
             }
         }
     }

@@ -31,6 +31,31 @@ pub enum PhaseName {
     Drain,
 }
 
+impl PhaseName {
+    /// The phase's name as records print it (`rest`, `fill`, …): a label
+    /// for metrics and the systemd status line.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PhaseName::Idle => "idle",
+            PhaseName::Faulted => "faulted",
+            PhaseName::Rest => "rest",
+            PhaseName::Fill => "fill",
+            PhaseName::Weigh => "weigh",
+            PhaseName::Pressurise => "pressurise",
+            PhaseName::Return => "return",
+            PhaseName::Vent => "vent",
+            PhaseName::Sweep => "sweep",
+            PhaseName::Drain => "drain",
+        }
+    }
+}
+
+impl std::fmt::Display for PhaseName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// Quality flags on a cycle record.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
@@ -667,6 +692,22 @@ mod interlock_kind_tests {
             let v = serde_json::to_value(&i).unwrap();
             assert_eq!(v["interlock"], i.kind().as_str(), "{i:?}");
             assert_eq!(serde_json::to_value(i.kind()).unwrap(), v["interlock"]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod phase_name_tests {
+    use super::*;
+
+    /// `as_str` is the name serde prints, for every phase.
+    #[test]
+    fn the_label_is_the_records_name() {
+        use PhaseName::*;
+        for p in [
+            Idle, Faulted, Rest, Fill, Weigh, Pressurise, Return, Vent, Sweep, Drain,
+        ] {
+            assert_eq!(serde_json::to_value(p).unwrap(), p.as_str(), "{p:?}");
         }
     }
 }

@@ -17,7 +17,7 @@
 //! must not hold station logic — that lives in the cores.
 
 use crate::service::{HttpConfig, StoreConfig, WitsConfig};
-use protocol::CanFrame;
+use protocol::Message;
 use rheo_core::config::{ConfigError, StationConfig};
 use rheo_core::helical::{HelicalConfig, HelicalError, HelicalStation};
 use rheo_core::multi::{AnyStation, StationSet};
@@ -29,7 +29,7 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 use tokio::time::Instant;
-use transport::{BusEvent, Filter, Transport, TransportError, TransportStats};
+use transport::{BusEvent, BusState, Filter, Transport, TransportError, TransportStats};
 
 /// The `rheod run` configuration file.
 ///
@@ -224,8 +224,8 @@ pub enum LoopEvent<'a> {
     Bus {
         /// Station clock, s.
         t_s: f64,
-        /// The state's tag.
-        state: &'static str,
+        /// The new state.
+        state: BusState,
     },
     /// The loop itself woke this much later than its next timer (the process
     /// was stopped, swapped out or starved): the stations were told, and
@@ -275,9 +275,10 @@ pub trait Sink {
     /// fsync): the loop's frames and valve commands wait behind it. An
     /// error stops the loop (after the safe state).
     fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError>;
-    /// A frame the stations were given, at its station-clock time (live
-    /// readings for a status page). Default: ignored.
-    fn frame(&mut self, _now: Duration, _frame: &CanFrame) {}
+    /// A frame the stations were given, as they decoded it, at its
+    /// station-clock time (live readings for a status page). Called for
+    /// every frame: must not lock anything a reader holds. Default: ignored.
+    fn frame(&mut self, _now: Duration, _msg: &Message) {}
     /// Called about once a second from the loop with the stations' state
     /// and the bus counters (the systemd watchdog, status, store retries).
     /// Default: nothing.
@@ -320,15 +321,21 @@ pub fn action_name(cmd: OperatorCommand) -> &'static str {
     }
 }
 
-/// One line of `rheod run`'s output that is not a record.
+/// One line of `rheod run`'s output that is not a record: its kind, its
+/// station-clock time, the store id when a store committed it first, and
+/// the report's own fields.
 #[derive(Debug, Serialize)]
-struct EventLine<'a, T: Serialize> {
-    event: &'static str,
-    t_s: f64,
+pub struct EventLine<'a, T: Serialize> {
+    /// `fault`, `phase`, `bus`, …
+    pub event: &'static str,
+    /// Station clock, s.
+    pub t_s: f64,
+    /// The store id (none on a plain `rheod run` without a store).
     #[serde(skip_serializing_if = "Option::is_none")]
-    id: Option<i64>,
+    pub id: Option<i64>,
+    /// The report's fields.
     #[serde(flatten)]
-    body: &'a T,
+    pub body: &'a T,
 }
 
 /// One stdout line of a record, of `rheod run` and of the demo: the kind
@@ -344,6 +351,139 @@ pub struct RecordLine<'a, R, T> {
     /// What the sim knows (none outside the demo).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub truth: Option<T>,
+}
+
+/// The bodies of the event lines that are not records of the cores. Their
+/// fields are in the order of their names, as the lines always had them.
+mod body {
+    use serde::Serialize;
+
+    #[derive(Serialize)]
+    pub struct Waiting {
+        #[serde(rename = "for")]
+        pub for_: &'static str,
+    }
+
+    #[derive(Serialize)]
+    pub struct Ready<'a> {
+        pub epoch_unix_s: f64,
+        pub stations: &'a [String],
+    }
+
+    #[derive(Serialize)]
+    pub struct Bus {
+        pub state: &'static str,
+    }
+
+    #[derive(Serialize)]
+    pub struct LoopStalled {
+        pub excused_s: f64,
+        pub stalled_s: f64,
+    }
+
+    #[derive(Serialize)]
+    pub struct Control<'a> {
+        pub action: &'static str,
+        pub by: &'static str,
+        pub station: &'a str,
+    }
+}
+
+/// A record's line with its store id.
+#[derive(Serialize)]
+struct IdRecordLine<'a, B: Serialize> {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    id: Option<i64>,
+    #[serde(flatten)]
+    line: RecordLine<'a, B, ()>,
+}
+
+/// The one JSON line of a report (no newline), with the store's `id` when
+/// it has one: what `rheod run` prints and what the store keeps. Each report
+/// is serialised once, here.
+pub fn render_line(ev: LoopEvent<'_>, id: Option<i64>) -> serde_json::Result<String> {
+    fn event<T: Serialize>(
+        event: &'static str,
+        t_s: f64,
+        id: Option<i64>,
+        body: &T,
+    ) -> serde_json::Result<String> {
+        serde_json::to_string(&EventLine {
+            event,
+            t_s,
+            id,
+            body,
+        })
+    }
+    fn record<B: Serialize>(
+        kind: &'static str,
+        id: Option<i64>,
+        body: &B,
+    ) -> serde_json::Result<String> {
+        serde_json::to_string(&IdRecordLine {
+            id,
+            line: RecordLine {
+                record: kind,
+                body,
+                truth: None::<()>,
+            },
+        })
+    }
+    match ev {
+        LoopEvent::Waiting => event(
+            "waiting",
+            0.0,
+            id,
+            &body::Waiting {
+                for_: "first frame",
+            },
+        ),
+        LoopEvent::Ready {
+            stations,
+            epoch_unix_s,
+        } => event(
+            "ready",
+            0.0,
+            id,
+            &body::Ready {
+                epoch_unix_s,
+                stations,
+            },
+        ),
+        LoopEvent::Bus { t_s, state } => event("bus", t_s, id, &body::Bus { state: state.tag() }),
+        LoopEvent::LoopStalled {
+            t_s,
+            stalled_s,
+            excused_s,
+        } => event(
+            "loop_stalled",
+            t_s,
+            id,
+            &body::LoopStalled {
+                excused_s,
+                stalled_s,
+            },
+        ),
+        LoopEvent::Cycle(r) => record("cycle", id, r),
+        LoopEvent::Interval(r) => record("interval", id, r),
+        LoopEvent::Fault(f) => event("fault", f.at_s, id, f),
+        LoopEvent::Phase { t_s, change } => event("phase", t_s, id, change),
+        LoopEvent::Control {
+            t_s,
+            station,
+            action,
+            by,
+        } => event(
+            "control",
+            t_s,
+            id,
+            &body::Control {
+                action,
+                by,
+                station,
+            },
+        ),
+    }
 }
 
 /// The JSON-lines sink: one line per report on `W` (stdout), flushed.
@@ -371,95 +511,18 @@ impl<W: Write> JsonLines<W> {
     }
 
     /// A finished line, newline added, flushed.
-    pub(crate) fn write_raw(&mut self, line: &str) -> std::io::Result<()> {
+    pub fn raw_line(&mut self, line: &str) -> std::io::Result<()> {
         self.out.write_all(line.as_bytes())?;
         self.out.write_all(b"\n")?;
         self.out.flush()
-    }
-
-    fn line(&mut self, value: &impl Serialize) -> Result<(), RunError> {
-        serde_json::to_writer(&mut self.out, value).map_err(std::io::Error::from)?;
-        writeln!(self.out)?;
-        self.out.flush()?;
-        Ok(())
-    }
-
-    fn event(
-        &mut self,
-        event: &'static str,
-        t_s: f64,
-        body: &impl Serialize,
-    ) -> Result<(), RunError> {
-        let id = self.next_id.take();
-        self.line(&EventLine {
-            event,
-            t_s,
-            id,
-            body,
-        })
-    }
-
-    fn record(&mut self, kind: &'static str, body: &impl Serialize) -> Result<(), RunError> {
-        #[derive(Serialize)]
-        struct Line<'a, B: Serialize> {
-            #[serde(skip_serializing_if = "Option::is_none")]
-            id: Option<i64>,
-            #[serde(flatten)]
-            line: RecordLine<'a, B, ()>,
-        }
-        let id = self.next_id.take();
-        self.line(&Line {
-            id,
-            line: RecordLine {
-                record: kind,
-                body,
-                truth: None::<()>,
-            },
-        })
     }
 }
 
 impl<W: Write> Sink for JsonLines<W> {
     fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError> {
-        match ev {
-            LoopEvent::Waiting => {
-                self.event("waiting", 0.0, &serde_json::json!({"for": "first frame"}))
-            }
-            LoopEvent::Ready {
-                stations,
-                epoch_unix_s,
-            } => self.event(
-                "ready",
-                0.0,
-                &serde_json::json!({"stations": stations, "epoch_unix_s": epoch_unix_s}),
-            ),
-            LoopEvent::Bus { t_s, state } => {
-                self.event("bus", t_s, &serde_json::json!({"state": state}))
-            }
-            LoopEvent::LoopStalled {
-                t_s,
-                stalled_s,
-                excused_s,
-            } => self.event(
-                "loop_stalled",
-                t_s,
-                &serde_json::json!({"stalled_s": stalled_s, "excused_s": excused_s}),
-            ),
-            LoopEvent::Cycle(r) => self.record("cycle", r),
-            LoopEvent::Interval(r) => self.record("interval", r),
-            LoopEvent::Fault(f) => self.event("fault", f.at_s, f),
-            LoopEvent::Phase { t_s, change } => self.event("phase", t_s, change),
-            LoopEvent::Control {
-                t_s,
-                station,
-                action,
-                by,
-            } => self.event(
-                "control",
-                t_s,
-                &serde_json::json!({"station": station, "action": action, "by": by}),
-            ),
-        }
+        let line = render_line(ev, self.next_id.take()).map_err(std::io::Error::from)?;
+        self.raw_line(&line)?;
+        Ok(())
     }
 }
 
@@ -607,8 +670,9 @@ pub async fn run_stations<T: Transport>(
     }
     if let Some((f, at)) = first {
         let t = clock.frame_time(at);
-        set.handle_frame(t, &f);
-        sink.frame(t, &f);
+        if let Some(msg) = set.handle_frame(t, &f) {
+            sink.frame(t, &msg);
+        }
     }
     drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
     let mut next_tick = Instant::now() + TICK;
@@ -660,15 +724,18 @@ pub async fn run_stations<T: Transport>(
                 Ok(BusEvent::Frame(f, at)) => {
                     let t = clock.frame_time(at);
                     let c0 = std::time::Instant::now();
-                    set.handle_frame(t, &f);
+                    // Decoded once, by the stations; the sink gets what they read.
+                    let msg = set.handle_frame(t, &f);
                     took = c0.elapsed();
-                    sink.frame(t, &f);
+                    if let Some(msg) = &msg {
+                        sink.frame(t, msg);
+                    }
                 }
                 Ok(BusEvent::State(state)) => {
                     let t = clock.now();
                     tracing::warn!(state = state.tag(), "CAN bus state");
                     summary.bus_events += 1;
-                    sink.emit(LoopEvent::Bus { t_s: t.as_secs_f64(), state: state.tag() })?;
+                    sink.emit(LoopEvent::Bus { t_s: t.as_secs_f64(), state })?;
                     if state.is_lost() {
                         set.handle_bus_lost(t, state.tag());
                     } else if state.is_restored() {

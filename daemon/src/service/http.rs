@@ -40,16 +40,22 @@
 //! router's own (unknown path, method, query); only hyper's answers to an
 //! unparsable request (400, 431) have no body.
 
-use super::sink::{unix_now_s, Shared, Status};
+use super::sink::{unix_now_s, CalibrationProgress, Shared, Status};
 use super::store::{self, Entry};
+use super::units::MudReport;
 use crate::run::Control;
+use crate::run::EventLine;
 use axum::extract::{Path, Query as UrlQuery, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
+use rheo_core::record::{FaultRecord, InterlockKind, PhaseName};
 use rheo_core::station::OperatorCommand;
+use serde::Serialize;
+use serde_json::value::RawValue;
+use std::collections::BTreeMap;
 use std::collections::HashMap;
 use std::convert::Infallible;
 use std::fmt::Write as _;
@@ -614,58 +620,136 @@ fn error(code: StatusCode, msg: impl Into<String>) -> Response {
     json_response(code, serde_json::json!({"error": msg.into()}))
 }
 
-/// `/status` as JSON, with ages at `now`.
-pub fn status_json(st: &Status, ready: bool, now: f64) -> serde_json::Value {
-    let stations: Vec<serde_json::Value> = st
+/// `/status`, with ages at `now`: a view of the [`Status`] that serde
+/// prints as it is (the fields in the order of their names, as `/status`
+/// always had them). Borrowed: serialise it while the snapshot is held.
+pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
+    let stations = st
         .stations
         .iter()
-        .map(|s| {
-            let readings: serde_json::Map<String, serde_json::Value> = s
+        .map(|s| StationView {
+            active_faults: s
+                .active_fault
+                .iter()
+                .map(|f| EventLine {
+                    event: "fault",
+                    t_s: f.at_s,
+                    id: None,
+                    body: f,
+                })
+                .collect(),
+            calibrating: s.calibrating.as_ref(),
+            calibration: s.calibration.as_ref(),
+            cycle: s.cycle,
+            faults: &s.faults,
+            kind: s.kind,
+            last_measurement: s.last_measurement.as_deref(),
+            last_measurement_age_s: s.last_measurement_unix_s.map(|t| (now - t).max(0.0)),
+            last_mud_report: s.last_mud_report.as_ref(),
+            measurements: s.measurements,
+            name: &s.name,
+            phase: s.phase,
+            readings: s
                 .readings
                 .iter()
                 .map(|(tag, r)| {
                     (
-                        (*tag).to_string(),
-                        serde_json::json!({
-                            "value": r.value, "unit": r.unit, "sensor_fault": r.sensor_fault,
-                            "age_s": (now - r.unix_s).max(0.0),
-                        }),
+                        *tag,
+                        ReadingView {
+                            age_s: (now - r.unix_s).max(0.0),
+                            sensor_fault: r.sensor_fault,
+                            unit: r.unit,
+                            value: r.value,
+                        },
                     )
                 })
-                .collect();
-            serde_json::json!({
-                "name": s.name, "kind": s.kind, "slot": s.slot,
-                "phase": s.phase, "cycle": s.cycle,
-                "time_in_phase_s": (now - s.phase_since_unix_s).max(0.0),
-                "active_faults": s.active_fault.iter().collect::<Vec<_>>(),
-                "last_measurement": s.last_measurement,
-                "last_measurement_age_s": s.last_measurement_unix_s.map(|t| (now - t).max(0.0)),
-                "last_mud_report": s.last_mud_report,
-                "readings": readings,
-                "measurements": s.measurements,
-                "faults": s.faults,
-                "calibration": s.calibration,
-                "calibrating": s.calibrating,
-            })
+                .collect(),
+            slot: s.slot,
+            time_in_phase_s: (now - s.phase_since_unix_s).max(0.0),
         })
         .collect();
-    serde_json::json!({
-        "now_unix_s": now,
-        "started_unix_s": st.started_unix_s,
-        "ready": ready,
-        "bus_state": st.bus_state,
-        "store": {
-            "entries_written": st.store_entries, "pending": st.store_pending,
-            "dropped": st.store_dropped, "fault": st.store_fault,
+    StatusView {
+        bus_state: st.bus_state.tag(),
+        now_unix_s: now,
+        ready,
+        started_unix_s: st.started_unix_s,
+        stations,
+        store: StoreView {
+            dropped: st.store_dropped,
+            entries_written: st.store_entries,
+            fault: st.store_fault.as_deref(),
+            pending: st.store_pending,
         },
-        "stations": stations,
+    }
+}
+
+/// `/status` (see [`status_json`]).
+#[derive(Debug, Serialize)]
+pub struct StatusView<'a> {
+    bus_state: &'static str,
+    now_unix_s: f64,
+    ready: bool,
+    started_unix_s: f64,
+    stations: Vec<StationView<'a>>,
+    store: StoreView<'a>,
+}
+
+#[derive(Debug, Serialize)]
+struct StoreView<'a> {
+    dropped: u64,
+    entries_written: u64,
+    fault: Option<&'a str>,
+    pending: usize,
+}
+
+/// One station on `/status`.
+#[derive(Debug, Serialize)]
+struct StationView<'a> {
+    /// The latched fault as its event line (none or one).
+    active_faults: Vec<EventLine<'a, FaultRecord>>,
+    calibrating: Option<&'a CalibrationProgress>,
+    calibration: Option<&'a rheo_core::calibration::CalibrationCite>,
+    cycle: u64,
+    faults: &'a BTreeMap<InterlockKind, u64>,
+    kind: &'static str,
+    /// The stored line, as it is.
+    last_measurement: Option<&'a RawValue>,
+    last_measurement_age_s: Option<f64>,
+    last_mud_report: Option<&'a MudReport>,
+    measurements: u64,
+    name: &'a str,
+    phase: PhaseName,
+    readings: BTreeMap<&'static str, ReadingView>,
+    slot: u8,
+    time_in_phase_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ReadingView {
+    age_s: f64,
+    sensor_fault: bool,
+    unit: &'static str,
+    value: f64,
+}
+
+/// The `/status` text: serialised while the snapshot is held (briefly; the
+/// loop and the writer publish past readers, never waiting on them long).
+fn status_text(s: &AppState, now: f64) -> String {
+    let ready = s.shared.ready.load(Ordering::SeqCst);
+    let st = s.shared.status();
+    serde_json::to_string(&status_json(&st, ready, now)).unwrap_or_else(|e| {
+        tracing::error!(error = %e, "/status not serialised");
+        "{}".into()
     })
 }
 
 async fn status(State(s): State<AppState>) -> Response {
-    let ready = s.shared.ready.load(Ordering::SeqCst);
-    let v = status_json(&s.shared.status(), ready, unix_now_s());
-    json_response(StatusCode::OK, v)
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        status_text(&s, unix_now_s()),
+    )
+        .into_response()
 }
 
 /// Hours of measurements the page's plot shows (its `HOURS`).
@@ -676,8 +760,7 @@ pub const PAGE_HOURS: f64 = 6.0;
 /// requests. A store that cannot be read gives an empty plot, not an error.
 async fn page(State(s): State<AppState>) -> Response {
     let now = unix_now_s();
-    let ready = s.shared.ready.load(Ordering::SeqCst);
-    let status = status_json(&s.shared.status(), ready, now);
+    let status = status_text(&s, now);
     let since = now - PAGE_HOURS * 3600.0;
     let q = MeasurementsQuery {
         since: Some(since),
@@ -699,9 +782,21 @@ async fn page(State(s): State<AppState>) -> Response {
         Err(_) => Vec::new(),
     };
     // `</` would end the script element early.
-    let initial = serde_json::json!({"status": status, "points": points, "since": since})
-        .to_string()
-        .replace("</", "<\\/");
+    #[derive(Serialize)]
+    struct Initial<'a> {
+        status: &'a RawValue,
+        points: Vec<serde_json::Value>,
+        since: f64,
+    }
+    // `status_text` makes JSON (or `{}`); `null` would be a blank page.
+    let status = RawValue::from_string(status).unwrap_or_default();
+    let initial = serde_json::to_string(&Initial {
+        status: &status,
+        points,
+        since,
+    })
+    .unwrap_or_else(|_| "null".into())
+    .replace("</", "<\\/");
     Html(PAGE.replacen("/*INITIAL*/null", &initial, 1)).into_response()
 }
 

@@ -286,10 +286,7 @@ pub fn metrics_text(st: &Status, ready: bool, now: f64) -> String {
         e.sample(
             phase,
             "",
-            &[
-                ("station", name),
-                ("phase", s.phase.as_str().unwrap_or("unknown")),
-            ],
+            &[("station", name), ("phase", s.phase.as_str())],
             1u64,
         );
         e.sample(phase_s, "", &station, (now - s.phase_since_unix_s).max(0.0));
@@ -300,7 +297,12 @@ pub fn metrics_text(st: &Status, ready: bool, now: f64) -> String {
             s.measurements,
         );
         for (cause, n) in &s.faults {
-            e.sample(faults, "", &[("station", name), ("cause", cause)], *n);
+            e.sample(
+                faults,
+                "",
+                &[("station", name), ("cause", cause.as_str())],
+                *n,
+            );
         }
         e.sample(faulted, "", &station, s.active_fault.is_some());
         e.sample(compute, "_sum", &station, s.compute_s.0);
@@ -478,7 +480,7 @@ mod tests {
         let mut s = StationStatus::default();
         s.name = name.into();
         s.kind = kind;
-        s.phase = "fill".into();
+        s.phase = rheo_core::record::PhaseName::Fill;
         s.measurements = 3;
         s.last_mud_report = Some(report);
         s.readings.insert(
@@ -515,8 +517,13 @@ mod tests {
             ],
             ..Status::default()
         };
-        st.stations[0].faults.insert("tank_overpressure".into(), 1);
-        st.stations[2].faults.insert("overfill_level".into(), 2);
+        use rheo_core::record::InterlockKind;
+        st.stations[0]
+            .faults
+            .insert(InterlockKind::TankOverpressure, 1);
+        st.stations[2]
+            .faults
+            .insert(InterlockKind::OverfillLevel, 2);
         st.timer_lateness.add(std::time::Duration::from_millis(3));
         st
     }

@@ -1,15 +1,22 @@
 //! The service's [`Sink`] and the store writer: one pipeline from the loop
 //! to every consumer.
 //!
-//! The loop's side ([`ServiceSink`]) turns each report into its JSON line
-//! and hands it, typed ([`Pending`]), to the **store writer**, a thread of
-//! its own that owns the [`Store`]. The loop never waits for a commit (nor
+//! The loop's side ([`ServiceSink`]) serialises each report once, into the
+//! JSON line the store keeps, and hands that line with what the status needs
+//! of the report, typed ([`Pending`], [`Update`]), to the **store writer**, a
+//! thread of its own that owns the [`Store`]. Nothing is parsed back: stdout
+//! prints the stored line (with its id), the status keeps the typed phase,
+//! fault and bus state and, for a measurement, the stored line itself. The loop never waits for a commit (nor
 //! its fsync): a slow disk delays the records, never a frame or a valve
 //! command. The writer commits what has queued up in one transaction, and
 //! only after the commit publishes each entry with its id: the stdout line,
 //! the [`Status`] snapshot (a `tokio::sync::watch`) for HTTP, the `/events`
 //! broadcast and, for measurements, the WITS0 port. "Committed before
 //! published" holds for every consumer.
+//!
+//! Live readings do not wait for the store and do not take the status's
+//! lock per frame: the sink keeps each instrument's last reading and
+//! publishes them all at the loop's tick (about once a second).
 //!
 //! When the store cannot write (the disk full, an I/O error) that is a fault
 //! of the service, not a crash: it is logged and shown on `/status`,
@@ -36,16 +43,18 @@ use super::units::MudReport;
 use super::wits;
 use super::WitsConfig;
 use crate::run::{JsonLines, LoopEvent, RunError, Sink};
-use protocol::{CanFrame, Message, Reading, ValvePosition};
+use protocol::{Message, Reading, ValvePosition};
 use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::record::{FaultRecord, InterlockKind, PhaseName};
 use serde::Serialize;
+use serde_json::value::RawValue;
 use std::collections::{BTreeMap, VecDeque};
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime};
-use transport::TransportStats;
+use transport::{BusState, TransportStats};
 
 /// Reports waiting for a store that cannot write, at most; beyond this the
 /// oldest are dropped, counted (`rheod_store_dropped_total`) and written to
@@ -79,7 +88,7 @@ pub struct ReadingStatus {
 }
 
 /// One station, as the service sees it.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone)]
 pub struct StationStatus {
     /// Name.
     pub name: String,
@@ -88,15 +97,15 @@ pub struct StationStatus {
     /// Bus slot.
     pub slot: u8,
     /// Phase (`rest`, `fill`, …, `faulted`, `idle`, `sweep`).
-    pub phase: serde_json::Value,
+    pub phase: PhaseName,
     /// Since when (Unix seconds).
     pub phase_since_unix_s: f64,
     /// Cycle or interval number of the phase.
     pub cycle: u64,
     /// The latched fault while the station is faulted.
-    pub active_fault: Option<serde_json::Value>,
-    /// Last measurement (the record's JSON line).
-    pub last_measurement: Option<serde_json::Value>,
+    pub active_fault: Option<FaultRecord>,
+    /// Last measurement: the record's JSON line as the store keeps it.
+    pub last_measurement: Option<Box<RawValue>>,
     /// The last measurement in oilfield units.
     pub last_mud_report: Option<MudReport>,
     /// When it was made (Unix seconds).
@@ -106,7 +115,7 @@ pub struct StationStatus {
     /// Measurements made since the service started.
     pub measurements: u64,
     /// Faults since the service started, by cause.
-    pub faults: BTreeMap<String, u64>,
+    pub faults: BTreeMap<InterlockKind, u64>,
     /// Sum and count of the computation times of its measurements (the
     /// station-core call that produced each), and the last.
     pub compute_s: (f64, u64, f64),
@@ -115,8 +124,31 @@ pub struct StationStatus {
     pub calibration: Option<rheo_core::calibration::CalibrationCite>,
     /// A calibration in progress: fluid, cycles in and wanted.
     pub calibrating: Option<CalibrationProgress>,
-    #[serde(skip)]
     density_kg_m3: Option<f64>,
+}
+
+impl Default for StationStatus {
+    fn default() -> Self {
+        StationStatus {
+            name: String::new(),
+            kind: "",
+            slot: 0,
+            phase: PhaseName::Idle,
+            phase_since_unix_s: 0.0,
+            cycle: 0,
+            active_fault: None,
+            last_measurement: None,
+            last_mud_report: None,
+            last_measurement_unix_s: None,
+            readings: BTreeMap::new(),
+            measurements: 0,
+            faults: BTreeMap::new(),
+            compute_s: (0.0, 0, 0.0),
+            calibration: None,
+            calibrating: None,
+            density_kg_m3: None,
+        }
+    }
 }
 
 /// A calibration in progress, on `/status`.
@@ -154,18 +186,17 @@ fn calibration_status(
 }
 
 /// What the HTTP thread reads.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone)]
 pub struct Status {
     /// When the service started (Unix seconds).
     pub started_unix_s: f64,
     /// The stations.
     pub stations: Vec<StationStatus>,
     /// The CAN bus's last state (`up` until told otherwise).
-    pub bus_state: String,
-    /// Bus state changes seen, by state.
-    pub bus_events: BTreeMap<String, u64>,
+    pub bus_state: BusState,
+    /// Bus state changes seen, by state's tag.
+    pub bus_events: BTreeMap<&'static str, u64>,
     /// The transport's counters.
-    #[serde(skip)]
     pub bus: TransportStats,
     /// Entries committed to the store since start.
     pub store_entries: u64,
@@ -179,6 +210,24 @@ pub struct Status {
     pub wits_blocks: (u64, u64),
     /// How late the loop ran the stations' timers (as of the last tick).
     pub timer_lateness: Lateness,
+}
+
+impl Default for Status {
+    fn default() -> Self {
+        Status {
+            started_unix_s: 0.0,
+            stations: Vec::new(),
+            bus_state: BusState::Up,
+            bus_events: BTreeMap::new(),
+            bus: TransportStats::default(),
+            store_entries: 0,
+            store_pending: 0,
+            store_dropped: 0,
+            store_fault: None,
+            wits_blocks: (0, 0),
+            timer_lateness: Lateness::default(),
+        }
+    }
 }
 
 /// Upper bounds (seconds) of the timer-lateness histogram's buckets.
@@ -258,14 +307,40 @@ pub struct Pending {
     pub unix_s: f64,
     /// Station (`""` for the service's own reports).
     pub station: String,
-    /// Kind (`cycle`, `phase`, …).
+    /// Kind (`cycle`, `phase`, …): the store's column.
     pub kind: &'static str,
-    /// The JSON line as stored.
+    /// The JSON line as stored: the report's one serialisation.
     pub line: String,
-    /// A measurement in mud-report units (for WITS0 and the status).
-    pub report: Option<MudReport>,
-    /// The computation time of the core call that made a measurement.
-    pub compute: Option<Duration>,
+    /// What the report changes in the status, once committed.
+    pub update: Update,
+}
+
+/// What a committed report changes in the [`Status`], typed: the writer
+/// dispatches on this, never on the kind's string or the line's fields.
+#[derive(Debug)]
+pub enum Update {
+    /// Nothing (waiting, ready, a stall, a control, a calibration cycle).
+    None,
+    /// The bus changed state.
+    Bus(BusState),
+    /// A station changed phase.
+    Phase {
+        /// The new phase.
+        to: PhaseName,
+        /// The cycle it belongs to.
+        cycle: u64,
+    },
+    /// A station went to its safe state.
+    Fault(Box<FaultRecord>),
+    /// A measurement (the stored line is the status's last measurement).
+    Measurement {
+        /// A helical interval (else a Marsh cycle): WITS0 sends it so.
+        interval: bool,
+        /// In mud-report units (for WITS0 and the status).
+        report: Box<MudReport>,
+        /// The computation time of the core call that made it.
+        compute: Option<Duration>,
+    },
 }
 
 /// The service sink: the loop's end of the pipeline. See the module docs.
@@ -280,6 +355,13 @@ pub struct ServiceSink {
     lateness: Lateness,
     /// The helical stations' configured densities, by name.
     densities: BTreeMap<String, f64>,
+    /// Each station's slot, in the status's order.
+    slots: Vec<u8>,
+    /// Each station's last reading of each instrument (the status's order),
+    /// published at the tick.
+    readings: Vec<BTreeMap<&'static str, ReadingStatus>>,
+    /// Readings arrived since the last tick.
+    readings_new: bool,
 }
 
 /// What the store writer did, when it ends.
@@ -374,7 +456,7 @@ impl ServiceSink {
                     name: s.name().to_string(),
                     kind,
                     slot: s.slot().get(),
-                    phase: serde_json::to_value(s.phase()).unwrap_or_default(),
+                    phase: s.phase(),
                     phase_since_unix_s: now,
                     cycle: 0,
                     active_fault: None,
@@ -394,7 +476,7 @@ impl ServiceSink {
         let mut status = Status {
             started_unix_s: now,
             stations,
-            bus_state: "up".into(),
+            bus_state: BusState::Up,
             bus_events: BTreeMap::new(),
             bus: TransportStats::default(),
             store_entries: 0,
@@ -405,6 +487,7 @@ impl ServiceSink {
             timer_lateness: Lateness::default(),
         };
         seed_last_measurements(&store, &mut status);
+        let slots: Vec<u8> = status.stations.iter().map(|s| s.slot).collect();
         let latched = store
             .aside()
             .map(|a| format!("{}: {a}", store.path().display()));
@@ -446,6 +529,9 @@ impl ServiceSink {
             last_compute: None,
             lateness: Lateness::default(),
             densities,
+            readings: vec![BTreeMap::new(); slots.len()],
+            slots,
+            readings_new: false,
         };
         Ok((sink, shared))
     }
@@ -507,14 +593,7 @@ fn status_line(st: &Status) -> String {
     let mut parts: Vec<String> = st
         .stations
         .iter()
-        .map(|s| {
-            format!(
-                "{}: {} (cycle {})",
-                s.name,
-                s.phase.as_str().unwrap_or("?"),
-                s.cycle
-            )
-        })
+        .map(|s| format!("{}: {} (cycle {})", s.name, s.phase, s.cycle))
         .collect();
     if let Some(f) = &st.store_fault {
         parts.push(format!("STORE FAULT: {f}"));
@@ -722,24 +801,39 @@ impl<W: Write> Writer<W> {
         if let Err(e) = self.lines.raw_line(&line) {
             tracing::warn!(error = %e, "stdout");
         }
-        let value: serde_json::Value = serde_json::from_str(&p.line).unwrap_or_default();
         let mut wits_sent = None;
-        if let (Some(r), Some((tx, cfg))) = (&p.report, &self.wits) {
-            if let Some(block) = wits::station_block(&p.station, p.kind == "interval", r, cfg) {
+        if let (
+            Update::Measurement {
+                interval, report, ..
+            },
+            Some((tx, cfg)),
+        ) = (&p.update, &self.wits)
+        {
+            if let Some(block) = wits::station_block(&p.station, *interval, report, cfg) {
                 wits_sent = Some(tx.try_send(block).is_ok());
             }
         }
+        // The status keeps the stored text of a measurement, not a parse.
+        let stored = match &p.update {
+            Update::Measurement { .. } => match RawValue::from_string(p.line.clone()) {
+                Ok(raw) => Some(raw),
+                Err(e) => {
+                    tracing::error!(error = %e, "a measurement's line is not JSON; not on /status");
+                    None
+                }
+            },
+            _ => None,
+        };
+        let Pending {
+            unix_s,
+            station,
+            kind,
+            update,
+            ..
+        } = p;
         self.shared.update(|st| {
             st.store_entries += 1;
-            update_status(
-                st,
-                p.kind,
-                &p.station,
-                p.unix_s,
-                &value,
-                p.report.clone(),
-                p.compute,
-            );
+            update_status(st, &station, unix_s, update, stored);
             match wits_sent {
                 Some(true) => st.wits_blocks.0 += 1,
                 Some(false) => st.wits_blocks.1 += 1,
@@ -748,9 +842,9 @@ impl<W: Write> Writer<W> {
         });
         let _ = self.shared.events.send(Arc::new(Entry {
             id,
-            unix_s: p.unix_s,
-            station: p.station,
-            kind: p.kind.to_string(),
+            unix_s,
+            station,
+            kind: kind.to_string(),
             body: line,
         }));
     }
@@ -771,10 +865,12 @@ fn seed_last_measurements(store: &Store, st: &mut Status) {
         match store.query(&q) {
             Ok(mut v) => {
                 if let Some(e) = v.pop() {
+                    // Read from the store once, at start: the mud report
+                    // from its fields, the line itself kept as it is.
                     let value: serde_json::Value =
                         serde_json::from_str(&e.body).unwrap_or_default();
                     s.last_mud_report = MudReport::from_stored(&e.kind, &value, s.density_kg_m3);
-                    s.last_measurement = Some(value);
+                    s.last_measurement = RawValue::from_string(e.body).ok();
                     s.last_measurement_unix_s = Some(e.unix_s);
                 }
             }
@@ -783,41 +879,42 @@ fn seed_last_measurements(store: &Store, st: &mut Status) {
     }
 }
 
+/// A committed report's change to the status (`stored`: a measurement's
+/// stored line).
 fn update_status(
     st: &mut Status,
-    kind: &str,
     station: &str,
     unix_s: f64,
-    v: &serde_json::Value,
-    report: Option<MudReport>,
-    compute: Option<Duration>,
+    update: Update,
+    stored: Option<Box<RawValue>>,
 ) {
-    if kind == "bus" {
-        let state = v["state"].as_str().unwrap_or("?").to_string();
-        *st.bus_events.entry(state.clone()).or_default() += 1;
+    if let Update::Bus(state) = update {
+        *st.bus_events.entry(state.tag()).or_default() += 1;
         st.bus_state = state;
         return;
     }
     let Some(s) = st.stations.iter_mut().find(|s| s.name == station) else {
         return;
     };
-    match kind {
-        "phase" => {
-            if s.phase == "faulted" {
+    match update {
+        Update::None | Update::Bus(_) => {}
+        Update::Phase { to, cycle } => {
+            if s.phase == PhaseName::Faulted {
                 s.active_fault = None;
             }
-            s.phase = v["to"].clone();
+            s.phase = to;
             s.phase_since_unix_s = unix_s;
-            s.cycle = v["cycle"].as_u64().unwrap_or(s.cycle);
+            s.cycle = cycle;
         }
-        "fault" => {
-            let cause = v["interlock"].as_str().unwrap_or("unknown").to_string();
-            *s.faults.entry(cause).or_default() += 1;
-            s.active_fault = Some(v.clone());
+        Update::Fault(f) => {
+            *s.faults.entry(f.interlock.kind()).or_default() += 1;
+            s.active_fault = Some(*f);
         }
-        "cycle" | "interval" => {
-            s.last_measurement = Some(v.clone());
-            s.last_mud_report = report;
+        Update::Measurement {
+            report, compute, ..
+        } => {
+            s.last_measurement = stored;
+            s.last_mud_report = Some(*report);
             s.last_measurement_unix_s = Some(unix_s);
             s.measurements += 1;
             if let Some(d) = compute {
@@ -825,14 +922,6 @@ fn update_status(
                 s.compute_s = (s.compute_s.0 + d, s.compute_s.1 + 1, d);
             }
         }
-        _ => {}
-    }
-}
-
-impl<W: Write> JsonLines<W> {
-    /// A line written as it is.
-    pub fn raw_line(&mut self, line: &str) -> std::io::Result<()> {
-        self.write_raw(line)
     }
 }
 
@@ -865,33 +954,40 @@ impl Sink for ServiceSink {
         if let LoopEvent::Cycle(r) = ev {
             self.calibration_finished(r);
         }
-        let report = match ev {
-            LoopEvent::Cycle(r) if r.calibration_cycle => None,
-            LoopEvent::Cycle(r) => Some(MudReport::from_cycle(r)),
-            LoopEvent::Interval(r) => Some(MudReport::from_interval(
-                r,
-                self.densities.get(&r.station).copied(),
-            )),
-            _ => None,
+        let update = match ev {
+            LoopEvent::Bus { state, .. } => Update::Bus(state),
+            LoopEvent::Phase { change, .. } => Update::Phase {
+                to: change.to,
+                cycle: change.cycle,
+            },
+            LoopEvent::Fault(f) => Update::Fault(Box::new(f.clone())),
+            LoopEvent::Cycle(r) if r.calibration_cycle => Update::None,
+            LoopEvent::Cycle(r) => Update::Measurement {
+                interval: false,
+                report: Box::new(MudReport::from_cycle(r)),
+                compute: self.last_compute.take(),
+            },
+            LoopEvent::Interval(r) => Update::Measurement {
+                interval: true,
+                report: Box::new(MudReport::from_interval(
+                    r,
+                    self.densities.get(&r.station).copied(),
+                )),
+                compute: self.last_compute.take(),
+            },
+            LoopEvent::Waiting
+            | LoopEvent::Ready { .. }
+            | LoopEvent::LoopStalled { .. }
+            | LoopEvent::Control { .. } => Update::None,
         };
-        let compute = if report.is_some() {
-            self.last_compute.take()
-        } else {
-            None
-        };
-        let mut buf = JsonLines::new(Vec::new());
-        buf.emit(ev)?;
-        let line = String::from_utf8(buf.into_inner())
-            .map_err(|e| RunError::Io(std::io::Error::other(e)))?
-            .trim_end()
-            .to_string();
+        // The report's one serialisation: the line the store keeps.
+        let line = crate::run::render_line(ev, None).map_err(std::io::Error::from)?;
         let p = Pending {
             unix_s,
             station: station.to_string(),
             kind,
             line,
-            report,
-            compute,
+            update,
         };
         // Never blocks: the writer commits on its own thread.
         let sent = self.tx.as_ref().is_some_and(|tx| tx.send(p).is_ok());
@@ -900,7 +996,7 @@ impl Sink for ServiceSink {
                 "the store writer has stopped; no report can be stored",
             )));
         }
-        if kind == "ready" {
+        if matches!(ev, LoopEvent::Ready { .. }) {
             // The bus is open (the loop runs) and so is the store.
             self.shared.ready.store(true, Ordering::SeqCst);
             let status = self.status_line();
@@ -909,27 +1005,25 @@ impl Sink for ServiceSink {
         Ok(())
     }
 
-    fn frame(&mut self, now: Duration, frame: &CanFrame) {
-        let Ok(Message::Measurement { node, reading, .. }) = Message::decode(frame) else {
+    fn frame(&mut self, now: Duration, msg: &Message) {
+        let Message::Measurement { node, reading, .. } = msg else {
             return;
         };
-        let (value, unit, sensor_fault) = reading_value(&reading);
-        let unix_s = self.epoch_unix_s + now.as_secs_f64();
-        self.shared.status.send_if_modified(|st| {
-            if let Some(s) = st.stations.iter_mut().find(|s| s.slot == node.slot.get()) {
-                s.readings.insert(
-                    node.component.tag(),
-                    ReadingStatus {
-                        value,
-                        unit,
-                        sensor_fault,
-                        unix_s,
-                    },
-                );
-            }
-            // Readings are read on demand; nobody waits on them.
-            false
-        });
+        let Some(i) = self.slots.iter().position(|s| *s == node.slot.get()) else {
+            return;
+        };
+        let (value, unit, sensor_fault) = reading_value(reading);
+        // Kept here, published at the tick: no lock per frame.
+        self.readings[i].insert(
+            node.component.tag(),
+            ReadingStatus {
+                value,
+                unit,
+                sensor_fault,
+                unix_s: self.epoch_unix_s + now.as_secs_f64(),
+            },
+        );
+        self.readings_new = true;
     }
 
     fn computed(&mut self, took: Duration) {
@@ -955,15 +1049,21 @@ impl Sink for ServiceSink {
             .last_tick_ms
             .store((now * 1e3) as u64, Ordering::Relaxed);
         let lateness = self.lateness;
+        let readings = std::mem::take(&mut self.readings_new).then_some(&self.readings);
+        // One write of the snapshot a second: the readings since the last
+        // tick, the counters, each core's phase and calibration.
         self.shared.update(|st| {
             st.bus = bus;
             st.timer_lateness = lateness;
-            for (s, core) in st.stations.iter_mut().zip(set.stations()) {
+            for (i, (s, core)) in st.stations.iter_mut().zip(set.stations()).enumerate() {
                 (s.calibration, s.calibrating) = calibration_status(core);
-                let phase = serde_json::to_value(core.phase()).unwrap_or_default();
+                let phase = core.phase();
                 if s.phase != phase {
                     s.phase = phase;
                     s.phase_since_unix_s = now;
+                }
+                if let Some(r) = readings.and_then(|r| r.get(i)) {
+                    s.readings.clone_from(r);
                 }
             }
         });
