@@ -755,6 +755,24 @@ async fn status(State(s): State<AppState>) -> Response {
 /// Hours of measurements the page's plot shows (its `HOURS`).
 pub const PAGE_HOURS: f64 = 6.0;
 
+/// What the page plots of a stored measurement.
+#[derive(Debug, Default, serde::Deserialize)]
+struct PlotFields {
+    apparent_viscosity_pa_s: Option<f64>,
+    density_kg_m3: Option<f64>,
+    viscosity_pa_s: Option<f64>,
+}
+
+/// One point of the page's plot (fields in the order of their names).
+#[derive(Debug, Serialize)]
+struct PlotPoint<'a> {
+    apparent_viscosity_pa_s: Option<f64>,
+    density_kg_m3: Option<f64>,
+    station: &'a str,
+    unix_s: f64,
+    viscosity_pa_s: Option<f64>,
+}
+
 /// The page with its first state in it (`INITIAL`): the status and the
 /// plot's points, so that it shows at once, without waiting for its own
 /// requests. A store that cannot be read gives an empty plot, not an error.
@@ -767,25 +785,30 @@ async fn page(State(s): State<AppState>) -> Response {
         limit: Some(5000),
         ..MeasurementsQuery::default()
     };
-    let points: Vec<serde_json::Value> = match load(&s, &q).await {
-        Ok((entries, _)) => entries
-            .iter()
-            .map(|e| {
-                let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
-                serde_json::json!({
-                    "unix_s": e.unix_s, "station": e.station,
-                    "density_kg_m3": v["density_kg_m3"], "viscosity_pa_s": v["viscosity_pa_s"],
-                    "apparent_viscosity_pa_s": v["apparent_viscosity_pa_s"],
-                })
-            })
-            .collect(),
+    let entries = match load(&s, &q).await {
+        Ok((entries, _)) => entries,
         Err(_) => Vec::new(),
     };
+    let points: Vec<PlotPoint<'_>> = entries
+        .iter()
+        .map(|e| {
+            // The three plotted fields, read from the stored line (a line
+            // without them plots nothing).
+            let f: PlotFields = serde_json::from_str(&e.body).unwrap_or_default();
+            PlotPoint {
+                apparent_viscosity_pa_s: f.apparent_viscosity_pa_s,
+                density_kg_m3: f.density_kg_m3,
+                station: &e.station,
+                unix_s: e.unix_s,
+                viscosity_pa_s: f.viscosity_pa_s,
+            }
+        })
+        .collect();
     // `</` would end the script element early.
     #[derive(Serialize)]
     struct Initial<'a> {
         status: &'a RawValue,
-        points: Vec<serde_json::Value>,
+        points: Vec<PlotPoint<'a>>,
         since: f64,
     }
     // `status_text` makes JSON (or `{}`); `null` would be a blank page.
@@ -1056,77 +1079,116 @@ pub fn utc(unix_s: f64) -> String {
     )
 }
 
-const CSV_HEADER: &str = "id,time_utc,unix_s,station,kind,viscosity_pa_s,viscosity_std_pa_s,reference_shear_rate_1_s,density_kg_m3,density_std_kg_m3,model,yield_stress_pa,yield_stress_std_pa,flow_behaviour_n,flow_behaviour_n_std,consistency_pa_sn,flags,gel_10s_pa,gel_10s_std_pa,gel_10min_pa,gel_10min_std_pa\r\n";
+/// The columns of the measurement CSV.
+const CSV_COLUMNS: [&str; 21] = [
+    "id",
+    "time_utc",
+    "unix_s",
+    "station",
+    "kind",
+    "viscosity_pa_s",
+    "viscosity_std_pa_s",
+    "reference_shear_rate_1_s",
+    "density_kg_m3",
+    "density_std_kg_m3",
+    "model",
+    "yield_stress_pa",
+    "yield_stress_std_pa",
+    "flow_behaviour_n",
+    "flow_behaviour_n_std",
+    "consistency_pa_sn",
+    "flags",
+    "gel_10s_pa",
+    "gel_10s_std_pa",
+    "gel_10min_pa",
+    "gel_10min_std_pa",
+];
 
-fn csv_field(out: &mut String, v: &serde_json::Value) {
+/// A stored field as CSV text: empty for none, a number as the store has
+/// it (every digit of the double), anything else as its text.
+fn csv_text(v: &serde_json::Value) -> String {
     match v {
-        serde_json::Value::Null => {}
-        serde_json::Value::Number(n) => {
-            let _ = write!(out, "{n}");
-        }
-        other => {
-            let s = match other {
-                serde_json::Value::String(s) => s.clone(),
-                o => o.to_string(),
-            };
-            if s.contains([',', '"', '\n', '\r']) {
-                let _ = write!(out, "\"{}\"", s.replace('"', "\"\""));
-            } else {
-                out.push_str(&s);
-            }
-        }
+        serde_json::Value::Null => String::new(),
+        serde_json::Value::Number(n) => n.to_string(),
+        serde_json::Value::String(s) => s.clone(),
+        o => o.to_string(),
     }
 }
 
-/// The CSV of measurement entries (RFC 4180, CRLF).
+/// The CSV of measurement entries (RFC 4180, CRLF; the `csv` crate quotes
+/// a field only when it must).
 pub fn csv(entries: &[Entry]) -> String {
-    let mut out = String::from(CSV_HEADER);
-    for e in entries {
-        let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
-        let pick = |a: &str, b: &str| {
-            if v[a].is_null() {
-                v[b].clone()
-            } else {
-                v[a].clone()
-            }
-        };
-        let flags = v["flags"]
-            .as_array()
-            .map(|f| {
-                f.iter()
-                    .filter_map(|x| x.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" ")
-            })
-            .unwrap_or_default();
-        let _ = write!(out, "{},{},{},", e.id, utc(e.unix_s), e.unix_s);
-        csv_field(&mut out, &serde_json::Value::String(e.station.clone()));
-        out.push(',');
-        out.push_str(&e.kind);
-        for f in [
-            pick("viscosity_pa_s", "apparent_viscosity_pa_s"),
-            v["viscosity_std_pa_s"].clone(),
-            v["reference_shear_rate_1_s"].clone(),
-            v["density_kg_m3"].clone(),
-            v["density_std_kg_m3"].clone(),
-            v["model"].clone(),
-            v["yield_stress_pa"].clone(),
-            v["yield_stress_std_pa"].clone(),
-            v["flow_behaviour_n"].clone(),
-            v["flow_behaviour_n_std"].clone(),
-            pick("consistency_k_pa_sn", "consistency_m_pa_sn"),
-            serde_json::Value::String(flags),
-            v["gel_10s_pa"].clone(),
-            v["gel_10s_std_pa"].clone(),
-            v["gel_10min_pa"].clone(),
-            v["gel_10min_std_pa"].clone(),
-        ] {
-            out.push(',');
-            csv_field(&mut out, &f);
+    let mut w = ::csv::WriterBuilder::new()
+        .terminator(::csv::Terminator::CRLF)
+        .from_writer(Vec::new());
+    let mut rows = || -> ::csv::Result<()> {
+        w.write_record(CSV_COLUMNS)?;
+        for e in entries {
+            let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
+            let pick = |a: &str, b: &str| {
+                if v[a].is_null() {
+                    csv_text(&v[b])
+                } else {
+                    csv_text(&v[a])
+                }
+            };
+            let flags = v["flags"]
+                .as_array()
+                .map(|f| {
+                    f.iter()
+                        .filter_map(|x| x.as_str())
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .unwrap_or_default();
+            let mut row = vec![
+                e.id.to_string(),
+                utc(e.unix_s),
+                e.unix_s.to_string(),
+                e.station.clone(),
+                e.kind.clone(),
+                pick("viscosity_pa_s", "apparent_viscosity_pa_s"),
+            ];
+            row.extend(
+                [
+                    "viscosity_std_pa_s",
+                    "reference_shear_rate_1_s",
+                    "density_kg_m3",
+                    "density_std_kg_m3",
+                    "model",
+                    "yield_stress_pa",
+                    "yield_stress_std_pa",
+                    "flow_behaviour_n",
+                    "flow_behaviour_n_std",
+                ]
+                .iter()
+                .map(|k| csv_text(&v[*k])),
+            );
+            row.push(pick("consistency_k_pa_sn", "consistency_m_pa_sn"));
+            row.push(flags);
+            row.extend(
+                [
+                    "gel_10s_pa",
+                    "gel_10s_std_pa",
+                    "gel_10min_pa",
+                    "gel_10min_std_pa",
+                ]
+                .iter()
+                .map(|k| csv_text(&v[*k])),
+            );
+            w.write_record(&row)?;
         }
-        out.push_str("\r\n");
+        Ok(())
+    };
+    let written = rows();
+    // Into a Vec: neither can fail but for memory; the text so far stands.
+    if let Err(e) = written {
+        tracing::error!(error = %e, "CSV not written whole");
     }
-    out
+    let bytes = w
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner().get_ref().clone());
+    String::from_utf8_lossy(&bytes).into_owned()
 }
 
 fn csv_response(entries: &[Entry]) -> Response {
@@ -1477,6 +1539,31 @@ mod tests {
             x.to_bits(),
             "{field}"
         );
+    }
+
+    #[test]
+    fn a_csv_reader_reads_the_export_back_field_for_field() {
+        let e = Entry {
+            id: 3,
+            unix_s: 1.25,
+            station: "rig \"A\",\r\nmarsh".into(),
+            kind: "interval".into(),
+            body: r#"{"apparent_viscosity_pa_s":0.031,"model":"power_law","flags":["turbulent"]}"#
+                .into(),
+        };
+        let c = csv(&[e]);
+        let mut r = ::csv::Reader::from_reader(c.as_bytes());
+        let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+        assert_eq!(header, CSV_COLUMNS);
+        let rows: Vec<::csv::StringRecord> = r.records().map(Result::unwrap).collect();
+        assert_eq!(rows.len(), 1, "{c}");
+        let row = &rows[0];
+        assert_eq!(row.len(), CSV_COLUMNS.len());
+        assert_eq!(&row[3], "rig \"A\",\r\nmarsh", "{c}");
+        assert_eq!(&row[5], "0.031", "the apparent viscosity of an interval");
+        assert_eq!(&row[10], "power_law");
+        assert_eq!(&row[16], "turbulent");
+        assert_eq!(&row[17], "", "no gel");
     }
 
     #[test]
