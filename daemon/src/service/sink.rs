@@ -1161,6 +1161,80 @@ mod tests {
         .unwrap()
     }
 
+    /// A fault, a bus change and a phase land in the status typed; /status
+    /// prints the fault as the stdout line (less its id) and the names
+    /// serde gives them, with nothing parsed back on the way.
+    #[test]
+    fn reports_land_typed_in_the_status_and_print_as_their_lines() {
+        use rheo_core::record::{FaultRecord, Interlock};
+        let dir = tmp("typed");
+        let set = marsh_only();
+        let store = Store::open(&dir, &StoreConfig::default()).unwrap();
+        let out = Out::default();
+        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let f = FaultRecord {
+            station: "marsh-1".into(),
+            at_s: 2.0,
+            phase: PhaseName::Fill,
+            interlock: Interlock::OverfillLevel { level_m: 0.5 },
+            message: "overfill".into(),
+        };
+        let c = phase(PhaseName::Fill, 1.0);
+        sink.emit(LoopEvent::Phase {
+            t_s: 1.0,
+            change: &c,
+        })
+        .unwrap();
+        sink.emit(LoopEvent::Fault(&f)).unwrap();
+        sink.emit(LoopEvent::Bus {
+            t_s: 3.0,
+            state: BusState::BusOff,
+        })
+        .unwrap();
+        eventually("all committed", || shared.status().store_entries == 3);
+        let view = {
+            let st = shared.status();
+            assert_eq!(st.bus_state, BusState::BusOff);
+            assert_eq!(st.bus_events.get("bus_off"), Some(&1));
+            let s = &st.stations[0];
+            assert_eq!((s.phase, s.cycle), (PhaseName::Fill, 1));
+            assert_eq!(s.faults.get(&InterlockKind::OverfillLevel), Some(&1));
+            assert_eq!(s.active_fault.as_ref(), Some(&f));
+            serde_json::to_string(&super::super::http::status_json(&st, true, 10.0)).unwrap()
+        };
+        let v: serde_json::Value = serde_json::from_str(&view).unwrap();
+        let mut fault_line = out.lines()[1].clone();
+        assert_eq!(fault_line["event"], "fault", "{fault_line}");
+        fault_line.as_object_mut().unwrap().remove("id");
+        let station = &v["stations"][0];
+        assert_eq!(station["active_faults"][0], fault_line, "{view}");
+        assert_eq!(station["faults"]["overfill_level"], 1, "{view}");
+        assert_eq!(station["phase"], "fill");
+        assert_eq!(v["bus_state"], "bus_off");
+
+        // Live readings wait for the tick: none per frame.
+        let node = protocol::Node::new(
+            protocol::StationSlot::new(0).unwrap(),
+            protocol::Component::Gauge11,
+        );
+        let msg = Message::Measurement {
+            node,
+            seq: 0,
+            reading: Reading::Pressure {
+                pressure_pa: 2.5e5,
+                sensor_fault: false,
+            },
+        };
+        sink.frame(Duration::from_secs(4), &msg);
+        assert!(shared.status().stations[0].readings.is_empty());
+        sink.tick(&set, Duration::from_secs(5), TransportStats::default())
+            .unwrap();
+        let r = shared.status().stations[0].readings.get("PG11").cloned();
+        assert_eq!(r.map(|r| (r.value, r.unit)), Some((2.5e5, "Pa")));
+        sink.finish();
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[test]
     fn a_full_disk_holds_the_reports_in_order_until_it_writes_again() {
         let dir = tmp("full");
