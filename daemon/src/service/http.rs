@@ -40,16 +40,22 @@
 //! router's own (unknown path, method, query); only hyper's answers to an
 //! unparsable request (400, 431) have no body.
 
-use super::sink::{unix_now_s, Shared, Status};
+use super::sink::{unix_now_s, CalibrationProgress, Shared, Status};
 use super::store::{self, Entry};
+use super::units::MudReport;
 use crate::run::Control;
+use crate::run::EventLine;
 use axum::extract::{Path, Query as UrlQuery, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::Router;
+use rheo_core::record::{FaultRecord, InterlockKind, PhaseName};
 use rheo_core::station::OperatorCommand;
+use serde::Serialize;
+use serde_json::value::RawValue;
+use std::collections::BTreeMap;
 use std::collections::HashMap;
 use std::convert::Infallible;
 use std::fmt::Write as _;
@@ -614,94 +620,206 @@ fn error(code: StatusCode, msg: impl Into<String>) -> Response {
     json_response(code, serde_json::json!({"error": msg.into()}))
 }
 
-/// `/status` as JSON, with ages at `now`.
-pub fn status_json(st: &Status, ready: bool, now: f64) -> serde_json::Value {
-    let stations: Vec<serde_json::Value> = st
+/// `/status`, with ages at `now`: a view of the [`Status`] that serde
+/// prints as it is (the fields in the order of their names, as `/status`
+/// always had them). Borrowed: serialise it while the snapshot is held.
+pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
+    let stations = st
         .stations
         .iter()
-        .map(|s| {
-            let readings: serde_json::Map<String, serde_json::Value> = s
+        .map(|s| StationView {
+            active_faults: s
+                .active_fault
+                .iter()
+                .map(|f| EventLine {
+                    event: "fault",
+                    t_s: f.at_s,
+                    id: None,
+                    body: f,
+                })
+                .collect(),
+            calibrating: s.calibrating.as_ref(),
+            calibration: s.calibration.as_ref(),
+            cycle: s.cycle,
+            faults: &s.faults,
+            kind: s.kind,
+            last_measurement: s.last_measurement.as_deref(),
+            last_measurement_age_s: s.last_measurement_unix_s.map(|t| (now - t).max(0.0)),
+            last_mud_report: s.last_mud_report.as_ref(),
+            measurements: s.measurements,
+            name: &s.name,
+            phase: s.phase,
+            readings: s
                 .readings
                 .iter()
                 .map(|(tag, r)| {
                     (
-                        (*tag).to_string(),
-                        serde_json::json!({
-                            "value": r.value, "unit": r.unit, "sensor_fault": r.sensor_fault,
-                            "age_s": (now - r.unix_s).max(0.0),
-                        }),
+                        *tag,
+                        ReadingView {
+                            age_s: (now - r.unix_s).max(0.0),
+                            sensor_fault: r.sensor_fault,
+                            unit: r.unit,
+                            value: r.value,
+                        },
                     )
                 })
-                .collect();
-            serde_json::json!({
-                "name": s.name, "kind": s.kind, "slot": s.slot,
-                "phase": s.phase, "cycle": s.cycle,
-                "time_in_phase_s": (now - s.phase_since_unix_s).max(0.0),
-                "active_faults": s.active_fault.iter().collect::<Vec<_>>(),
-                "last_measurement": s.last_measurement,
-                "last_measurement_age_s": s.last_measurement_unix_s.map(|t| (now - t).max(0.0)),
-                "last_mud_report": s.last_mud_report,
-                "readings": readings,
-                "measurements": s.measurements,
-                "faults": s.faults,
-                "calibration": s.calibration,
-                "calibrating": s.calibrating,
-            })
+                .collect(),
+            slot: s.slot,
+            time_in_phase_s: (now - s.phase_since_unix_s).max(0.0),
         })
         .collect();
-    serde_json::json!({
-        "now_unix_s": now,
-        "started_unix_s": st.started_unix_s,
-        "ready": ready,
-        "bus_state": st.bus_state,
-        "store": {
-            "entries_written": st.store_entries, "pending": st.store_pending,
-            "dropped": st.store_dropped, "fault": st.store_fault,
+    StatusView {
+        bus_state: st.bus_state.tag(),
+        now_unix_s: now,
+        ready,
+        started_unix_s: st.started_unix_s,
+        stations,
+        store: StoreView {
+            dropped: st.store_dropped,
+            entries_written: st.store_entries,
+            fault: st.store_fault.as_deref(),
+            pending: st.store_pending,
         },
-        "stations": stations,
+    }
+}
+
+/// `/status` (see [`status_json`]).
+#[derive(Debug, Serialize)]
+pub struct StatusView<'a> {
+    bus_state: &'static str,
+    now_unix_s: f64,
+    ready: bool,
+    started_unix_s: f64,
+    stations: Vec<StationView<'a>>,
+    store: StoreView<'a>,
+}
+
+#[derive(Debug, Serialize)]
+struct StoreView<'a> {
+    dropped: u64,
+    entries_written: u64,
+    fault: Option<&'a str>,
+    pending: usize,
+}
+
+/// One station on `/status`.
+#[derive(Debug, Serialize)]
+struct StationView<'a> {
+    /// The latched fault as its event line (none or one).
+    active_faults: Vec<EventLine<'a, FaultRecord>>,
+    calibrating: Option<&'a CalibrationProgress>,
+    calibration: Option<&'a rheo_core::calibration::CalibrationCite>,
+    cycle: u64,
+    faults: &'a BTreeMap<InterlockKind, u64>,
+    kind: &'static str,
+    /// The stored line, as it is.
+    last_measurement: Option<&'a RawValue>,
+    last_measurement_age_s: Option<f64>,
+    last_mud_report: Option<&'a MudReport>,
+    measurements: u64,
+    name: &'a str,
+    phase: PhaseName,
+    readings: BTreeMap<&'static str, ReadingView>,
+    slot: u8,
+    time_in_phase_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct ReadingView {
+    age_s: f64,
+    sensor_fault: bool,
+    unit: &'static str,
+    value: f64,
+}
+
+/// The `/status` text: serialised while the snapshot is held (briefly; the
+/// loop and the writer publish past readers, never waiting on them long).
+fn status_text(s: &AppState, now: f64) -> String {
+    let ready = s.shared.ready.load(Ordering::SeqCst);
+    let st = s.shared.status();
+    serde_json::to_string(&status_json(&st, ready, now)).unwrap_or_else(|e| {
+        tracing::error!(error = %e, "/status not serialised");
+        "{}".into()
     })
 }
 
 async fn status(State(s): State<AppState>) -> Response {
-    let ready = s.shared.ready.load(Ordering::SeqCst);
-    let v = status_json(&s.shared.status(), ready, unix_now_s());
-    json_response(StatusCode::OK, v)
+    (
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        status_text(&s, unix_now_s()),
+    )
+        .into_response()
 }
 
 /// Hours of measurements the page's plot shows (its `HOURS`).
 pub const PAGE_HOURS: f64 = 6.0;
+
+/// What the page plots of a stored measurement.
+#[derive(Debug, Default, serde::Deserialize)]
+struct PlotFields {
+    apparent_viscosity_pa_s: Option<f64>,
+    density_kg_m3: Option<f64>,
+    viscosity_pa_s: Option<f64>,
+}
+
+/// One point of the page's plot (fields in the order of their names).
+#[derive(Debug, Serialize)]
+struct PlotPoint<'a> {
+    apparent_viscosity_pa_s: Option<f64>,
+    density_kg_m3: Option<f64>,
+    station: &'a str,
+    unix_s: f64,
+    viscosity_pa_s: Option<f64>,
+}
 
 /// The page with its first state in it (`INITIAL`): the status and the
 /// plot's points, so that it shows at once, without waiting for its own
 /// requests. A store that cannot be read gives an empty plot, not an error.
 async fn page(State(s): State<AppState>) -> Response {
     let now = unix_now_s();
-    let ready = s.shared.ready.load(Ordering::SeqCst);
-    let status = status_json(&s.shared.status(), ready, now);
+    let status = status_text(&s, now);
     let since = now - PAGE_HOURS * 3600.0;
     let q = MeasurementsQuery {
         since: Some(since),
         limit: Some(5000),
         ..MeasurementsQuery::default()
     };
-    let points: Vec<serde_json::Value> = match load(&s, &q).await {
-        Ok((entries, _)) => entries
-            .iter()
-            .map(|e| {
-                let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
-                serde_json::json!({
-                    "unix_s": e.unix_s, "station": e.station,
-                    "density_kg_m3": v["density_kg_m3"], "viscosity_pa_s": v["viscosity_pa_s"],
-                    "apparent_viscosity_pa_s": v["apparent_viscosity_pa_s"],
-                })
-            })
-            .collect(),
+    let entries = match load(&s, &q).await {
+        Ok((entries, _)) => entries,
         Err(_) => Vec::new(),
     };
+    let points: Vec<PlotPoint<'_>> = entries
+        .iter()
+        .map(|e| {
+            // The three plotted fields, read from the stored line (a line
+            // without them plots nothing).
+            let f: PlotFields = serde_json::from_str(&e.body).unwrap_or_default();
+            PlotPoint {
+                apparent_viscosity_pa_s: f.apparent_viscosity_pa_s,
+                density_kg_m3: f.density_kg_m3,
+                station: &e.station,
+                unix_s: e.unix_s,
+                viscosity_pa_s: f.viscosity_pa_s,
+            }
+        })
+        .collect();
     // `</` would end the script element early.
-    let initial = serde_json::json!({"status": status, "points": points, "since": since})
-        .to_string()
-        .replace("</", "<\\/");
+    #[derive(Serialize)]
+    struct Initial<'a> {
+        status: &'a RawValue,
+        points: Vec<PlotPoint<'a>>,
+        since: f64,
+    }
+    // `status_text` makes JSON (or `{}`); `null` would be a blank page.
+    let status = RawValue::from_string(status).unwrap_or_default();
+    let initial = serde_json::to_string(&Initial {
+        status: &status,
+        points,
+        since,
+    })
+    .unwrap_or_else(|_| "null".into())
+    .replace("</", "<\\/");
     Html(PAGE.replacen("/*INITIAL*/null", &initial, 1)).into_response()
 }
 
@@ -961,77 +1079,116 @@ pub fn utc(unix_s: f64) -> String {
     )
 }
 
-const CSV_HEADER: &str = "id,time_utc,unix_s,station,kind,viscosity_pa_s,viscosity_std_pa_s,reference_shear_rate_1_s,density_kg_m3,density_std_kg_m3,model,yield_stress_pa,yield_stress_std_pa,flow_behaviour_n,flow_behaviour_n_std,consistency_pa_sn,flags,gel_10s_pa,gel_10s_std_pa,gel_10min_pa,gel_10min_std_pa\r\n";
+/// The columns of the measurement CSV.
+const CSV_COLUMNS: [&str; 21] = [
+    "id",
+    "time_utc",
+    "unix_s",
+    "station",
+    "kind",
+    "viscosity_pa_s",
+    "viscosity_std_pa_s",
+    "reference_shear_rate_1_s",
+    "density_kg_m3",
+    "density_std_kg_m3",
+    "model",
+    "yield_stress_pa",
+    "yield_stress_std_pa",
+    "flow_behaviour_n",
+    "flow_behaviour_n_std",
+    "consistency_pa_sn",
+    "flags",
+    "gel_10s_pa",
+    "gel_10s_std_pa",
+    "gel_10min_pa",
+    "gel_10min_std_pa",
+];
 
-fn csv_field(out: &mut String, v: &serde_json::Value) {
+/// A stored field as CSV text: empty for none, a number as the store has
+/// it (every digit of the double), anything else as its text.
+fn csv_text(v: &serde_json::Value) -> String {
     match v {
-        serde_json::Value::Null => {}
-        serde_json::Value::Number(n) => {
-            let _ = write!(out, "{n}");
-        }
-        other => {
-            let s = match other {
-                serde_json::Value::String(s) => s.clone(),
-                o => o.to_string(),
-            };
-            if s.contains([',', '"', '\n', '\r']) {
-                let _ = write!(out, "\"{}\"", s.replace('"', "\"\""));
-            } else {
-                out.push_str(&s);
-            }
-        }
+        serde_json::Value::Null => String::new(),
+        serde_json::Value::Number(n) => n.to_string(),
+        serde_json::Value::String(s) => s.clone(),
+        o => o.to_string(),
     }
 }
 
-/// The CSV of measurement entries (RFC 4180, CRLF).
+/// The CSV of measurement entries (RFC 4180, CRLF; the `csv` crate quotes
+/// a field only when it must).
 pub fn csv(entries: &[Entry]) -> String {
-    let mut out = String::from(CSV_HEADER);
-    for e in entries {
-        let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
-        let pick = |a: &str, b: &str| {
-            if v[a].is_null() {
-                v[b].clone()
-            } else {
-                v[a].clone()
-            }
-        };
-        let flags = v["flags"]
-            .as_array()
-            .map(|f| {
-                f.iter()
-                    .filter_map(|x| x.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" ")
-            })
-            .unwrap_or_default();
-        let _ = write!(out, "{},{},{},", e.id, utc(e.unix_s), e.unix_s);
-        csv_field(&mut out, &serde_json::Value::String(e.station.clone()));
-        out.push(',');
-        out.push_str(&e.kind);
-        for f in [
-            pick("viscosity_pa_s", "apparent_viscosity_pa_s"),
-            v["viscosity_std_pa_s"].clone(),
-            v["reference_shear_rate_1_s"].clone(),
-            v["density_kg_m3"].clone(),
-            v["density_std_kg_m3"].clone(),
-            v["model"].clone(),
-            v["yield_stress_pa"].clone(),
-            v["yield_stress_std_pa"].clone(),
-            v["flow_behaviour_n"].clone(),
-            v["flow_behaviour_n_std"].clone(),
-            pick("consistency_k_pa_sn", "consistency_m_pa_sn"),
-            serde_json::Value::String(flags),
-            v["gel_10s_pa"].clone(),
-            v["gel_10s_std_pa"].clone(),
-            v["gel_10min_pa"].clone(),
-            v["gel_10min_std_pa"].clone(),
-        ] {
-            out.push(',');
-            csv_field(&mut out, &f);
+    let mut w = ::csv::WriterBuilder::new()
+        .terminator(::csv::Terminator::CRLF)
+        .from_writer(Vec::new());
+    let mut rows = || -> ::csv::Result<()> {
+        w.write_record(CSV_COLUMNS)?;
+        for e in entries {
+            let v: serde_json::Value = serde_json::from_str(&e.body).unwrap_or_default();
+            let pick = |a: &str, b: &str| {
+                if v[a].is_null() {
+                    csv_text(&v[b])
+                } else {
+                    csv_text(&v[a])
+                }
+            };
+            let flags = v["flags"]
+                .as_array()
+                .map(|f| {
+                    f.iter()
+                        .filter_map(|x| x.as_str())
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                })
+                .unwrap_or_default();
+            let mut row = vec![
+                e.id.to_string(),
+                utc(e.unix_s),
+                e.unix_s.to_string(),
+                e.station.clone(),
+                e.kind.clone(),
+                pick("viscosity_pa_s", "apparent_viscosity_pa_s"),
+            ];
+            row.extend(
+                [
+                    "viscosity_std_pa_s",
+                    "reference_shear_rate_1_s",
+                    "density_kg_m3",
+                    "density_std_kg_m3",
+                    "model",
+                    "yield_stress_pa",
+                    "yield_stress_std_pa",
+                    "flow_behaviour_n",
+                    "flow_behaviour_n_std",
+                ]
+                .iter()
+                .map(|k| csv_text(&v[*k])),
+            );
+            row.push(pick("consistency_k_pa_sn", "consistency_m_pa_sn"));
+            row.push(flags);
+            row.extend(
+                [
+                    "gel_10s_pa",
+                    "gel_10s_std_pa",
+                    "gel_10min_pa",
+                    "gel_10min_std_pa",
+                ]
+                .iter()
+                .map(|k| csv_text(&v[*k])),
+            );
+            w.write_record(&row)?;
         }
-        out.push_str("\r\n");
+        Ok(())
+    };
+    let written = rows();
+    // Into a Vec: neither can fail but for memory; the text so far stands.
+    if let Err(e) = written {
+        tracing::error!(error = %e, "CSV not written whole");
     }
-    out
+    let bytes = w
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner().get_ref().clone());
+    String::from_utf8_lossy(&bytes).into_owned()
 }
 
 fn csv_response(entries: &[Entry]) -> Response {
@@ -1382,6 +1539,31 @@ mod tests {
             x.to_bits(),
             "{field}"
         );
+    }
+
+    #[test]
+    fn a_csv_reader_reads_the_export_back_field_for_field() {
+        let e = Entry {
+            id: 3,
+            unix_s: 1.25,
+            station: "rig \"A\",\r\nmarsh".into(),
+            kind: "interval".into(),
+            body: r#"{"apparent_viscosity_pa_s":0.031,"model":"power_law","flags":["turbulent"]}"#
+                .into(),
+        };
+        let c = csv(&[e]);
+        let mut r = ::csv::Reader::from_reader(c.as_bytes());
+        let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+        assert_eq!(header, CSV_COLUMNS);
+        let rows: Vec<::csv::StringRecord> = r.records().map(Result::unwrap).collect();
+        assert_eq!(rows.len(), 1, "{c}");
+        let row = &rows[0];
+        assert_eq!(row.len(), CSV_COLUMNS.len());
+        assert_eq!(&row[3], "rig \"A\",\r\nmarsh", "{c}");
+        assert_eq!(&row[5], "0.031", "the apparent viscosity of an interval");
+        assert_eq!(&row[10], "power_law");
+        assert_eq!(&row[16], "turbulent");
+        assert_eq!(&row[17], "", "no gel");
     }
 
     #[test]
