@@ -11,7 +11,11 @@
 //!   [`temperature`], [`calibration`]: the maths, pure functions;
 //! - [`duct`], [`duct_hb`], [`helical_fit`]: the duct-flow solver, its
 //!   tables, and the helical fit;
-//! - [`config`], [`record`]: what goes in and what comes out;
+//! - [`config`], [`record`]: what goes in and what comes out ([`config`]:
+//!   the station configs and the `rheod run` file, parsed once into types
+//!   and checked by one pure validator with every problem's key path);
+//! - [`export`]: what a record becomes for the rig: the mud engineer's units
+//!   and the WITS0 block;
 //! - [`harness`] (feature `harness`): the stations and the simulated rig on
 //!   an in-process bus with simulated time that jumps to the next deadline.
 //!
@@ -24,6 +28,7 @@ pub mod config;
 pub mod duct;
 pub(crate) mod duct_grid;
 pub mod duct_hb;
+pub mod export;
 #[cfg(feature = "harness")]
 pub mod harness;
 pub mod helical;

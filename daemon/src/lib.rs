@@ -1,5 +1,9 @@
 //! `rheod`: the shell and the service around the `rheo-core` stations.
 //!
+//! - [`config`]: the run configuration (the types, the parse and the pure
+//!   validator are `rheo_core::config`'s; this reads the file and
+//!   `$STATE_DIRECTORY`), which [`run`] and [`service`] both import and
+//!   which imports neither;
 //! - [`run`]: `rheod run`, the tokio loop: one `select!` over the bus, the
 //!   stations' deadline, operator commands and shutdown;
 //! - [`service`]: what runs beside the loop: the record store, HTTP and the
@@ -16,6 +20,7 @@ pub mod analyze;
 #[cfg(feature = "sim")]
 pub mod calibrate;
 pub mod calibration_file;
+pub mod config;
 #[cfg(feature = "sim")]
 pub mod demo;
 pub mod run;

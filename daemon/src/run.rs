@@ -13,174 +13,36 @@
 //! to the stations through a channel when it is ready. Start-up is not held
 //! up: until then the intervals fit Newtonian and power law only and say so.
 //!
-//! This module owns the run configuration (the TOML file) and the loop; it
-//! must not hold station logic — that lives in the cores.
+//! This module owns the loop; it must not hold station logic — that lives in
+//! the cores — nor the configuration, which is [`crate::config`]'s (imported
+//! here, as by the service; `RunConfig` is re-exported at its old path). It
+//! imports nothing from [`crate::service`]: the service wraps the loop.
 
-use crate::service::{HttpConfig, StoreConfig, WitsConfig};
+use crate::config::RunConfigError;
+pub use crate::config::{RunConfig, RunConfigExt};
 use protocol::CanFrame;
-use rheo_core::config::{ConfigError, StationConfig};
-use rheo_core::helical::{HelicalConfig, HelicalError, HelicalStation};
-use rheo_core::multi::{AnyStation, StationSet};
+use rheo_core::multi::StationSet;
 use rheo_core::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
-use rheo_core::station::{OperatorCommand, Output, Station};
-use serde::{Deserialize, Serialize};
+use rheo_core::station::{OperatorCommand, Output};
+use serde::Serialize;
 use std::future::Future;
 use std::io::Write;
-use std::path::Path;
 use std::time::Duration;
 use tokio::time::Instant;
 use transport::{BusEvent, Filter, Transport, TransportError, TransportStats};
 
-/// The `rheod run` configuration file.
-///
-/// ```toml
-/// interface = "vcan0"
-///
-/// [[marsh]]          # one table per Marsh-funnel station (StationConfig)
-/// name = "marsh-1"
-/// slot = 0           # node ids 32·slot + the Fig. 2.1 numbers
-///
-/// [[helical]]        # one table per helical-channel station (HelicalConfig)
-/// name = "helical-1"
-/// slot = 1
-/// ```
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunConfig {
-    /// CAN interface (`can0`, `vcan0`).
-    pub interface: String,
-    /// Start cycling as soon as the daemon is up (default true).
-    #[serde(default = "yes")]
-    pub start: bool,
-    /// Marsh-funnel stations.
-    #[serde(default)]
-    pub marsh: Vec<StationConfig>,
-    /// Helical-channel stations.
-    #[serde(default)]
-    pub helical: Vec<HelicalConfig>,
-    /// Where the record store lives (default `/var/lib/rheod`, or systemd's
-    /// `$STATE_DIRECTORY` when set).
-    #[serde(default)]
-    pub data_dir: Option<std::path::PathBuf>,
-    /// The HTTP endpoints.
-    #[serde(default)]
-    pub http: HttpConfig,
-    /// The record store.
-    #[serde(default)]
-    pub store: StoreConfig,
-    /// The WITS0 serial feed (none without this table).
-    #[serde(default)]
-    pub wits: Option<WitsConfig>,
-}
-
-impl RunConfig {
-    /// The data directory: the config's, else `$STATE_DIRECTORY`, else
-    /// `/var/lib/rheod`.
-    pub fn data_dir(&self) -> std::path::PathBuf {
-        self.data_dir
-            .clone()
-            .or_else(|| std::env::var_os("STATE_DIRECTORY").map(Into::into))
-            .unwrap_or_else(|| "/var/lib/rheod".into())
-    }
-}
-
-fn yes() -> bool {
-    true
-}
-
 /// Why `rheod run` could not start or had to stop.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
-    /// The config file could not be read.
-    #[error("reading {path}: {source}")]
-    Read {
-        /// The file.
-        path: String,
-        /// Why.
-        source: std::io::Error,
-    },
-    /// The config file is not valid TOML or has unknown or mistyped keys.
-    #[error("{path}: {message}")]
-    Parse {
-        /// The file.
-        path: String,
-        /// The parser's account, with line and column.
-        message: String,
-    },
-    /// A Marsh station's config cannot work.
-    #[error("marsh station {index}: {source}")]
-    Marsh {
-        /// Position in the file (from 0).
-        index: usize,
-        /// Why.
-        source: ConfigError,
-    },
-    /// A helical station's config cannot work.
-    #[error("helical station {index}: {source}")]
-    Helical {
-        /// Position in the file (from 0).
-        index: usize,
-        /// Why.
-        source: HelicalError,
-    },
-    /// The config has problems (each on a line: `key.path: reason`).
-    #[error("{0}")]
-    Invalid(String),
-    /// No station, or two on one slot.
-    #[error("stations: {0}")]
-    Stations(String),
+    /// The config could not be read, parsed or turned into stations.
+    #[error(transparent)]
+    Config(#[from] RunConfigError),
     /// The bus could not be opened or failed for good.
     #[error(transparent)]
     Transport(#[from] TransportError),
     /// Writing stdout failed.
     #[error("writing output: {0}")]
     Io(#[from] std::io::Error),
-}
-
-impl RunConfig {
-    /// Read and check `path`.
-    pub fn load(path: &Path) -> Result<Self, RunError> {
-        let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| RunError::Read {
-            path: p.clone(),
-            source,
-        })?;
-        Self::parse(&text).map_err(|e| match e {
-            RunError::Invalid(message) => RunError::Parse { path: p, message },
-            other => other,
-        })
-    }
-
-    /// Parse and check a config's text: every problem found, one per line
-    /// with its key path (as `rheod check-config` prints them).
-    pub fn parse(text: &str) -> Result<Self, RunError> {
-        crate::service::check::check(text).map_err(|problems| {
-            RunError::Invalid(
-                problems
-                    .iter()
-                    .map(ToString::to_string)
-                    .collect::<Vec<_>>()
-                    .join("\n"),
-            )
-        })
-    }
-
-    /// Build the stations at `now` (the helical ones build their duct tables
-    /// here, before the bus opens).
-    pub fn stations(&self, now: Duration) -> Result<StationSet, RunError> {
-        let mut all = Vec::new();
-        for (index, m) in self.marsh.iter().enumerate() {
-            let s =
-                Station::new(m.clone(), now).map_err(|source| RunError::Marsh { index, source })?;
-            all.push(AnyStation::Marsh(Box::new(s)));
-        }
-        for (index, h) in self.helical.iter().enumerate() {
-            let s = HelicalStation::new(h.clone(), now)
-                .map_err(|source| RunError::Helical { index, source })?;
-            all.push(AnyStation::Helical(Box::new(s)));
-        }
-        StationSet::from_stations(all).map_err(|e| RunError::Stations(e.reason))
-    }
 }
 
 /// The kernel filters for a set of stations: their slots' nodes only.
@@ -918,6 +780,7 @@ async fn drain<T: Transport>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::path::Path;
 
     #[test]
     fn config_errors_name_the_station_and_field() {

@@ -5,6 +5,7 @@
 use device_sim::Scene;
 use rheo_core::harness::Harness;
 use rheo_core::multi::{AnyStation, StationSet};
+use rheod::config::RunConfigExt as _;
 use rheod::run::RunConfig;
 use std::path::Path;
 use std::time::Duration;

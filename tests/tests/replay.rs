@@ -11,6 +11,7 @@ use rheo_core::harness::station_config_for;
 use rheo_core::harness::{Harness, LOG_EPOCH};
 use rheo_core::record::CycleRecord;
 use rheo_core::{OperatorCommand, Output, Station};
+use rheod::config::RunConfigExt as _;
 use std::path::PathBuf;
 use std::time::Duration;
 

@@ -10,6 +10,7 @@
 mod common;
 
 use common::{bin, Proc};
+use rheod::config::RunConfigExt as _;
 use rheod::service::store::{open_reader, query, Entry, Query};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
@@ -397,7 +398,7 @@ fn run_pipeline(name: &str, commit_delay: Duration) -> PipelineRun {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/rheod-sim.toml");
     let mut cfg = rheod::run::RunConfig::load(Path::new(path)).unwrap();
     cfg.helical.clear();
-    cfg.http.bind = "127.0.0.1:0".into();
+    cfg.http.bind = Some("127.0.0.1:0".parse().unwrap());
     cfg.data_dir = Some(dir.clone());
     let scene = device_sim::Scene::load("quick-oil").unwrap();
     let set = cfg.stations(Duration::ZERO).unwrap();

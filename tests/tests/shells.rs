@@ -6,6 +6,7 @@
 use device_sim::live::run_plant;
 use device_sim::{Plant, Scene};
 use protocol::StationSlot;
+use rheod::config::RunConfigExt as _;
 use rheod::run::{receive_filters, run_stations, JsonLines, RunConfig};
 use serde_json::Value;
 use std::cell::RefCell;

@@ -2,8 +2,9 @@
 //! `decode`, `analyze` and `model`.
 
 use rheod::analyze;
+use rheod::config::{RunConfig, RunConfigExt as _};
 use rheod::demo::{self, DemoOptions};
-use rheod::run::{receive_filters, RunConfig, RunOptions};
+use rheod::run::{receive_filters, RunOptions};
 use std::io::Write;
 use std::process::ExitCode;
 use transport::SocketCan;
@@ -432,7 +433,10 @@ fn service_demo(f: &Flags) -> Result<(), String> {
         Some(p) => RunConfig::load(std::path::Path::new(p)).map_err(|e| e.to_string())?,
         None => RunConfig::parse(DEMO_CONFIG).map_err(|e| e.to_string())?,
     };
-    cfg.http.bind = f.get("--http").unwrap_or("127.0.0.1:8080").to_string();
+    cfg.http.bind = match f.get("--http") {
+        None => Some(rheo_core::config::file::DEFAULT_BIND),
+        Some(a) => rheo_core::config::file::bind::parse(a).map_err(|e| format!("--http: {e}"))?,
+    };
     cfg.data_dir = Some(
         f.get("--data-dir")
             .map_or_else(|| std::env::temp_dir().join("rheod-demo"), Into::into),
@@ -635,7 +639,7 @@ fn run(args: &[String]) -> Result<(), String> {
                         cfg.interface,
                         cfg.marsh.len(),
                         cfg.helical.len(),
-                        cfg.http.bind,
+                        rheo_core::config::file::bind::text(cfg.http.bind),
                         cfg.data_dir().display(),
                         cfg.wits.as_ref().map_or(String::new(), |w| format!(", WITS0 on {} at {} Bd", w.port, w.baud)),
                     );

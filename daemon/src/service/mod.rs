@@ -1,6 +1,7 @@
 //! The station as a service (issue 5): what `rheod run` adds around the
 //! station loop — the durable record store, the HTTP endpoints, the WITS0
-//! feed, systemd's notify protocol — and the service part of the config.
+//! feed, systemd's notify protocol — and the environment checks of the
+//! config ([`check`]). The config itself is [`crate::config`]'s.
 //!
 //! The station cores know nothing of this; [`sink::ServiceSink`] receives
 //! what the loop in [`crate::run`] produces and hands it to the store writer
@@ -17,105 +18,12 @@ pub mod store;
 pub mod units;
 pub mod wits;
 
-use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+/// The service's tables of the config, at their old paths (they are
+/// [`crate::config`]'s).
+pub use crate::config::{HttpConfig, StoreConfig, WitsConfig};
 
-/// `[http]`: the status endpoints.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct HttpConfig {
-    /// Address to listen on (default `127.0.0.1:8080`; loopback unless the
-    /// operator says otherwise). `"off"` disables HTTP.
-    #[serde(default = "default_bind")]
-    pub bind: String,
-    /// Bearer token for `POST /stations/{name}/start|stop|abort`. Without a
-    /// token (here or in `token_file`) control over HTTP is refused.
-    #[serde(default)]
-    pub token: Option<String>,
-    /// File holding the token (first line), e.g. a systemd credential.
-    #[serde(default)]
-    pub token_file: Option<PathBuf>,
-    /// `Host` headers answered besides the loopback names, the bind address
-    /// and the address a client connected to: `name`, `name:port`, an
-    /// address, or `"*"` for any (no DNS-rebinding guard). Others get 421.
-    #[serde(default)]
-    pub allowed_hosts: Vec<String>,
-}
-
-fn default_bind() -> String {
-    "127.0.0.1:8080".into()
-}
-
-impl Default for HttpConfig {
-    fn default() -> Self {
-        HttpConfig {
-            bind: default_bind(),
-            token: None,
-            token_file: None,
-            allowed_hosts: Vec::new(),
-        }
-    }
-}
-
-/// `[store]`: the SQLite record store in the data directory.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StoreConfig {
-    /// Records older than this are deleted (default 365 days).
-    #[serde(default = "default_retention_days")]
-    pub retention_days: f64,
-    /// Refuse to write (a `store_full` fault) when the file system holding
-    /// the data directory has less free space than this (default 50 MB).
-    #[serde(default = "default_min_free_bytes")]
-    pub min_free_bytes: u64,
-}
-
-fn default_retention_days() -> f64 {
-    365.0
-}
-
-fn default_min_free_bytes() -> u64 {
-    50_000_000
-}
-
-impl Default for StoreConfig {
-    fn default() -> Self {
-        StoreConfig {
-            retention_days: default_retention_days(),
-            min_free_bytes: default_min_free_bytes(),
-        }
-    }
-}
-
-/// `[wits]`: WITS level 0 blocks to the rig's data system over a serial port.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WitsConfig {
-    /// Serial device (`/dev/ttyS0`, `/dev/ttyUSB0`).
-    pub port: String,
-    /// Baud rate (default 9600).
-    #[serde(default = "default_baud")]
-    pub baud: u32,
-    /// Items to send, as 4-digit record+item codes (default: every item
-    /// [`wits::ITEMS`] knows: 0131, 0132, 2015, 2016, 2018, 2019, 2020, 2021,
-    /// 2050–2055).
-    #[serde(default = "wits::default_items")]
-    pub items: Vec<String>,
-    /// `oilfield` (ppg, cP, lbf/100 ft², s/qt; default) or `si`
-    /// (kg/m³, mPa·s, Pa, s/qt).
-    #[serde(default)]
-    pub units: wits::Units,
-    /// Per-station choices by station name (`[wits.stations.marsh-1]`):
-    /// the density item and the sample location ([`wits::StationWits`]).
-    #[serde(default)]
-    pub stations: std::collections::BTreeMap<String, wits::StationWits>,
-}
-
-fn default_baud() -> u32 {
-    9600
-}
-
-use crate::run::{run_stations, RunConfig, RunOptions, RunSummary};
+use crate::config::{RunConfig, RunConfigExt as _};
+use crate::run::{run_stations, RunOptions, RunSummary};
 use rheo_core::multi::StationSet;
 use std::future::Future;
 use std::io::Write;
@@ -180,12 +88,7 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
     let token = load_token(&cfg.http)?;
     let (mut sink, shared) = sink::ServiceSink::new(&set, store, &data_dir, out, cfg.wits.clone())?;
     let (control_tx, control_rx) = tokio::sync::mpsc::channel(16);
-    if cfg.http.bind != "off" {
-        let addr: std::net::SocketAddr = cfg
-            .http
-            .bind
-            .parse()
-            .map_err(|_| format!("http.bind: {:?} is not an address:port", cfg.http.bind))?;
+    if let Some(addr) = cfg.http.bind {
         let state = http::AppState {
             shared: shared.clone(),
             token: token.map(Into::into),
