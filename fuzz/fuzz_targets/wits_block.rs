@@ -7,8 +7,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use rheod::service::units::MudReport;
-use rheod::service::wits::{self, Units};
+use rheo_core::export::units::MudReport;
+use rheo_core::export::wits::{self, Units};
 
 fuzz_target!(|input: &[u8]| {
     if input.len() < 3 {
