@@ -980,7 +980,7 @@ mod tests {
     use rheo_core::record::{PhaseChange, PhaseName};
 
     fn marsh_only() -> StationSet {
-        crate::run::RunConfig::parse(
+        crate::config::RunConfig::parse(
             "interface = \"vcan0\"\n[[marsh]]\nname = \"marsh-1\"\nslot = 0\n",
         )
         .unwrap()
