@@ -25,15 +25,14 @@
 use crate::duct::{self, DuctError, FluxTable};
 use crate::duct_hb::HbFluxTable;
 use crate::helical_fit::{self, Channel, FitOptions, Point, PointSems};
-use crate::record::{
-    FaultRecord, Interlock, IntervalPoint, IntervalRecord, PhaseChange, PhaseName, SweepPlan,
+use crate::record::{Interlock, IntervalPoint, IntervalRecord, PhaseName, SweepPlan};
+use crate::shared::{
+    rounding_steps, Latch, Link, Machine, Nodes, OperatorCommand, Output, RearmPolicy, StationCore,
 };
-use crate::station::{transmit, BusLink, OperatorCommand, Output, Rearm, RearmPolicy, Watch};
 use crate::steady::{Stats, SteadyWindow};
 use crate::temperature::TemperatureSpan;
-use protocol::{Command, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
+use protocol::{Command, Component, Message, Node, Reading, StationSlot};
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -343,8 +342,7 @@ impl PointStats {
     /// (the rounding included: the coarser of the transmitters' resolution
     /// and the wire's count).
     fn point(&self, opening_pct: f64, two: bool, cfg: &HelicalConfig) -> IntervalPoint {
-        let (q_step, p_step) =
-            crate::station::rounding_steps(cfg.flow_resolution_m3_s, cfg.pressure_resolution_pa);
+        let (q_step, p_step) = rounding_steps(cfg.flow_resolution_m3_s, cfg.pressure_resolution_pa);
         let sem_p = |s: &Stats| s.std_of_mean_quantised(p_step);
         let (v1, v2, vt) = (
             sem_p(&self.d1).powi(2),
@@ -390,7 +388,9 @@ impl Phase {
 #[derive(Debug, Clone)]
 pub struct HelicalStation {
     cfg: HelicalConfig,
-    slot: StationSlot,
+    /// Slot, nodes, liveness, bus, latch and outputs (module
+    /// [`crate::shared`]).
+    link: Link,
     table: Arc<FluxTable>,
     /// The yield-stress table, once the shell has built it off the loop
     /// ([`HelicalStation::handle_hb_table`]); until then intervals fit
@@ -400,7 +400,6 @@ pub struct HelicalStation {
     intervals: u64,
     /// The plan the next interval sweeps.
     next_plan: SweepPlan,
-    watches: [Watch; 5],
     p2: Option<f64>,
     p5: Option<f64>,
     opening_cmd_pct: f64,
@@ -410,16 +409,6 @@ pub struct HelicalStation {
     /// The check at the end of the travel allowance has run.
     valve_deadline_spent: bool,
     next_refresh: Duration,
-    raised: Vec<String>,
-    /// Whether the latch may re-arm itself (transient faults only).
-    rearm: Rearm,
-    /// The re-arm the next phase change carries.
-    rearmed: Option<crate::record::Rearmed>,
-    lost_frames: u64,
-    /// Measurements dropped as duplicates or overtaken (not news).
-    repeated_frames: u64,
-    bus: BusLink,
-    out: VecDeque<Output>,
 }
 
 fn secs(d: Duration) -> f64 {
@@ -432,14 +421,32 @@ impl HelicalStation {
     pub fn new(cfg: HelicalConfig, now: Duration) -> Result<Self, HelicalError> {
         let slot = cfg.validate()?;
         let table = duct::table(cfg.channel().alpha())?;
-        let mut st = HelicalStation {
+        let link = Link::new(
+            cfg.name.clone(),
             slot,
+            Nodes {
+                all: &Component::HELICAL,
+                required: &REQUIRED,
+                // HTT10 is watched by nothing (its silence costs the record
+                // its temperature, not the station its interval), but it is
+                // started and read like the others; no other node is heard.
+                heard: |c| c == Component::HelicalTemperature10,
+            },
+            |_| true,
+            (cfg.data_timeout_s, cfg.heartbeat_timeout_s),
+            Latch::new(RearmPolicy::from_config(
+                cfg.rearm_after_s,
+                cfg.rearm_max_per_hour,
+            )),
+            now,
+        );
+        let mut st = HelicalStation {
+            link,
             table,
             hb_table: None,
             phase: Phase::Idle { start_at: None },
             intervals: 0,
             next_plan: SweepPlan::Default,
-            watches: [Watch::new(now); 5],
             p2: None,
             p5: None,
             opening_cmd_pct: 100.0,
@@ -448,71 +455,30 @@ impl HelicalStation {
             valve_alarmed: false,
             valve_deadline_spent: false,
             next_refresh: now,
-            raised: Vec::new(),
-            rearm: Rearm::default(),
-            rearmed: None,
-            lost_frames: 0,
-            repeated_frames: 0,
-            bus: BusLink::default(),
-            out: VecDeque::new(),
             cfg,
         };
         st.start_nodes(now);
         Ok(st)
     }
 
-    /// NMT start to every node and valve 8's command again.
-    fn start_nodes(&mut self, now: Duration) {
-        let slot = self.slot;
-        let msgs: Vec<Message> = Component::HELICAL
-            .iter()
-            .map(|&c| Message::Nmt {
-                command: NmtCommand::Start,
-                target_node: Node::new(slot, c).id(),
-            })
-            .collect();
-        self.send(msgs);
-        self.next_refresh = now;
-        self.refresh(now);
-    }
-
     /// The bus went away (`state`: `down` or `bus_off`): trip (valve 8 fully
     /// open, the interval abandoned) and judge no silence until it is back.
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted);
-        if let Some((interlock, message)) = self.bus.lose(state, running) {
-            self.trip(now, interlock, message);
-        }
+        self.bus_lost(now, state);
     }
 
     /// The bus is back: restart the nodes, command valve 8 again, count
     /// liveness from `now`; resume after `bus_resume_s` if the loss
     /// interrupted intervals and is the only latched fault.
     pub fn handle_bus_restored(&mut self, now: Duration) {
-        let Some(resume) = self.bus.restore() else {
-            return;
-        };
-        for w in &mut self.watches {
-            *w = Watch::new(now);
-        }
-        self.opening_cmd_since = now;
-        self.valve_alarmed = false;
-        self.valve_deadline_spent = false;
-        self.start_nodes(now);
-        if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
-            self.raised.clear();
-            let at = now + crate::config::saturating_duration_s(self.cfg.bus_resume_s);
-            self.transition(now, Phase::Idle { start_at: Some(at) });
-        }
+        self.bus_restored(now);
     }
 
     /// The shell could not listen for `gap` up to `now` (its own loop
     /// stalled): silence and valve 8's travel allowance are counted on the
     /// time it listened, as [`crate::Station::handle_stall`] does.
     pub fn handle_stall(&mut self, now: Duration, gap: Duration) {
-        for w in &mut self.watches {
-            w.excuse(gap, now);
-        }
+        self.link.excuse(gap, now);
         self.opening_cmd_since = (self.opening_cmd_since + gap)
             .min(now)
             .max(self.opening_cmd_since);
@@ -546,7 +512,7 @@ impl HelicalStation {
 
     /// The slot.
     pub fn slot(&self) -> StationSlot {
-        self.slot
+        self.link.slot
     }
 
     /// The phase.
@@ -556,16 +522,16 @@ impl HelicalStation {
 
     /// Next output.
     pub fn poll_output(&mut self) -> Option<Output> {
-        self.out.pop_front()
+        self.link.poll_output()
     }
 
     fn send(&mut self, msgs: Vec<Message>) {
-        transmit(&mut self.out, &self.cfg.name, msgs);
+        self.link.send(msgs);
     }
 
     fn valve_command(&self) -> Message {
         Message::Command {
-            node: Node::new(self.slot, Component::HelicalValve8),
+            node: Node::new(self.link.slot, Component::HelicalValve8),
             command: Command::ThrottleSetpoint {
                 opening_pct: self.opening_cmd_pct,
             },
@@ -595,15 +561,11 @@ impl HelicalStation {
     /// The earliest time [`HelicalStation::handle_timeout`] has work.
     pub fn poll_timeout(&self) -> Option<Duration> {
         let mut t = self.next_refresh;
-        if self.bus.is_lost() {
+        if self.link.bus.is_lost() {
             return Some(t);
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for w in &self.watches {
-            if let Some(d) = w.deadline(data, hb) {
-                t = t.min(d);
-            }
+        if let Some(d) = self.link.watch_deadline() {
+            t = t.min(d);
         }
         if !self.valve_alarmed && !self.valve_deadline_spent {
             t = t.min(
@@ -614,7 +576,7 @@ impl HelicalStation {
         match &self.phase {
             Phase::Idle { start_at: Some(s) } => t = t.min(*s),
             Phase::Faulted => {
-                if let Some(d) = self.rearm.deadline(self.rearm_policy()) {
+                if let Some(d) = self.link.latch.deadline() {
                     t = t.min(d);
                 }
             }
@@ -633,8 +595,7 @@ impl HelicalStation {
         match cmd {
             OperatorCommand::Start => {
                 if matches!(self.phase, Phase::Idle { .. } | Phase::Faulted) {
-                    self.raised.clear();
-                    self.rearm.cleared();
+                    self.link.latch.clear();
                     // Perhaps another mud: learn it again.
                     self.next_plan = SweepPlan::Default;
                     let at = now + crate::config::saturating_duration_s(self.cfg.start_delay_s);
@@ -660,14 +621,7 @@ impl HelicalStation {
         let from = self.phase.name();
         self.phase = next;
         let to = self.phase.name();
-        self.out.push_back(Output::Phase(PhaseChange {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            from,
-            to,
-            cycle: self.intervals,
-            rearmed: self.rearmed.take(),
-        }));
+        self.link.phase_change(now, from, to, self.intervals);
     }
 
     fn begin_interval(&mut self, now: Duration) {
@@ -687,7 +641,7 @@ impl HelicalStation {
             arrived: false,
             points: Vec::new(),
             unsteady_steps: 0,
-            lost_at_start: self.lost_frames,
+            lost_at_start: self.link.lost_frames,
             temperature: TemperatureSpan::default(),
         };
         self.transition(now, Phase::Sweep(Box::new(sweep)));
@@ -731,20 +685,12 @@ impl HelicalStation {
     /// Timers: refresh, silent instruments, valve allowance, step and interval timeouts.
     pub fn handle_timeout(&mut self, now: Duration) {
         self.refresh(now);
-        if self.bus.is_lost() {
+        if self.link.bus.is_lost() {
             return;
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for (i, &c) in REQUIRED.iter().enumerate() {
-            for (interlock, message) in self.watches[i].silences(c, now, data, hb) {
-                self.trip(now, interlock, message);
-            }
-        }
+        self.trip_silences(now);
         self.check_valve(now);
-        if matches!(self.phase, Phase::Faulted) && self.rearm.pending() {
-            self.poll_rearm(now);
-        }
+        self.poll_rearm(now);
         let (timed_out, step_out) = match &self.phase {
             Phase::Idle { start_at: Some(s) } if now >= *s => {
                 self.begin_interval(now);
@@ -801,57 +747,8 @@ impl HelicalStation {
 
     /// A decoded message from the bus.
     pub fn handle_message(&mut self, now: Duration, msg: &Message) {
-        let Some(node) = msg.node() else { return };
-        if node.slot != self.slot {
-            return;
-        }
-        // Temperature transmitter HTT10 is watched by nothing (its silence
-        // costs the record its temperature, not the station its cycle), but
-        // it is started and read like the others.
-        let Some(i) = REQUIRED.iter().position(|&c| c == node.component) else {
-            if node.component != Component::HelicalTemperature10 {
-                return;
-            }
-            match *msg {
-                Message::Heartbeat { state, .. } if state != NmtState::Operational => {
-                    self.send(vec![Message::Nmt {
-                        command: NmtCommand::Start,
-                        target_node: node.id(),
-                    }]);
-                }
-                Message::Measurement { reading, .. } => {
-                    self.handle_reading(now, node.component, reading)
-                }
-                _ => {}
-            }
-            return;
-        };
-        match *msg {
-            Message::Heartbeat { state, .. } => {
-                self.watches[i].heartbeat(now);
-                if state != NmtState::Operational {
-                    self.send(vec![Message::Nmt {
-                        command: NmtCommand::Start,
-                        target_node: node.id(),
-                    }]);
-                }
-            }
-            Message::Measurement { seq, reading, .. } => {
-                match self.watches[i].data(now, seq) {
-                    crate::station::Arrival::Fresh { lost } => self.lost_frames += lost,
-                    crate::station::Arrival::Late => {
-                        self.lost_frames = self.lost_frames.saturating_sub(1);
-                        self.repeated_frames += 1;
-                        return;
-                    }
-                    crate::station::Arrival::Repeat => {
-                        self.repeated_frames += 1;
-                        return;
-                    }
-                }
-                self.handle_reading(now, node.component, reading);
-            }
-            _ => {}
+        if let Some((c, reading, _)) = self.link.arrival(now, msg) {
+            self.handle_reading(now, c, reading);
         }
     }
 
@@ -1075,7 +972,7 @@ impl HelicalStation {
         if s.unsteady_steps > 0 {
             flags.push("step_not_steady".into());
         }
-        let lost = self.lost_frames.saturating_sub(s.lost_at_start);
+        let lost = self.link.lost_frames.saturating_sub(s.lost_at_start);
         if lost > 0 {
             flags.push("frames_lost".into());
         }
@@ -1085,14 +982,7 @@ impl HelicalStation {
         }
         let record = match result {
             Ok(f) => {
-                for fl in &f.flags {
-                    flags.push(
-                        serde_json::to_value(fl)
-                            .ok()
-                            .and_then(|v| v.as_str().map(String::from))
-                            .unwrap_or_default(),
-                    );
-                }
+                flags.extend(f.flags.iter().map(|fl| fl.as_str().to_string()));
                 IntervalRecord {
                     station: self.cfg.name.clone(),
                     interval: s.interval,
@@ -1155,50 +1045,96 @@ impl HelicalStation {
                 temperature_std_c: temperature.map(|t| t.temperature_std_c),
             },
         };
-        self.out.push_back(Output::Interval(Box::new(record)));
+        self.link.push(Output::Interval(Box::new(record)));
         // Straight on to the next interval: flow is continuous.
         self.phase = Phase::Sweep(s);
         self.begin_interval(now);
     }
+}
 
-    fn rearm_policy(&self) -> RearmPolicy {
-        RearmPolicy::from_config(self.cfg.rearm_after_s, self.cfg.rearm_max_per_hour)
+impl Machine for HelicalStation {
+    fn link(&self) -> &Link {
+        &self.link
     }
 
-    /// Latched on transient faults only: re-arm once every instrument has
-    /// been heard for `rearm_after_s` (module `station::rearm`).
-    fn poll_rearm(&mut self, now: Duration) {
-        let healthy = !self.bus.is_lost() && self.watches.iter().all(Watch::healthy);
-        let policy = self.rearm_policy();
-        if let Some((rearmed, resume)) = self.rearm.poll(now, healthy, policy) {
-            tracing::info!(station = %self.cfg.name, causes = ?rearmed.causes, "re-armed after transient faults");
-            self.raised.clear();
-            self.rearmed = Some(rearmed);
-            let start_at = resume.then_some(now);
-            self.transition(now, Phase::Idle { start_at });
-        }
+    fn link_mut(&mut self) -> &mut Link {
+        &mut self.link
     }
 
-    fn trip(&mut self, now: Duration, interlock: Interlock, message: String) {
-        let key = interlock.key();
-        if self.raised.contains(&key) {
-            return;
-        }
-        self.raised.push(key);
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted);
-        self.rearm.tripped(&interlock, running);
-        let phase = self.phase.name();
-        tracing::warn!(station = %self.cfg.name, %message, "interlock");
-        self.out.push_back(Output::Fault(FaultRecord {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            phase,
-            interlock,
-            message,
-        }));
+    fn phase_name(&self) -> PhaseName {
+        self.phase.name()
+    }
+
+    fn running(&self) -> bool {
+        !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
+    }
+
+    /// Valve 8 fully open: no pressure builds against a closed outlet.
+    fn to_safe(&mut self, now: Duration) {
         if !matches!(self.phase, Phase::Faulted) {
             self.transition(now, Phase::Faulted);
         }
         self.set_opening(now, 100.0);
+    }
+
+    fn command_all(&mut self, now: Duration) {
+        self.next_refresh = now;
+        self.refresh(now);
+    }
+
+    fn restart_allowance(&mut self, now: Duration) {
+        self.opening_cmd_since = now;
+        self.valve_alarmed = false;
+        self.valve_deadline_spent = false;
+    }
+
+    fn unlatch(&mut self, now: Duration, start_at: Option<Duration>) {
+        self.transition(now, Phase::Idle { start_at });
+    }
+
+    fn bus_resume_s(&self) -> f64 {
+        self.cfg.bus_resume_s
+    }
+}
+
+impl StationCore for HelicalStation {
+    fn name(&self) -> &str {
+        &self.cfg.name
+    }
+    fn slot(&self) -> StationSlot {
+        self.link.slot
+    }
+    fn phase(&self) -> PhaseName {
+        self.phase.name()
+    }
+    fn lost_frames(&self) -> u64 {
+        self.link.lost_frames
+    }
+    fn repeated_frames(&self) -> u64 {
+        self.link.repeated_frames
+    }
+    fn handle_message(&mut self, now: Duration, msg: &Message) {
+        HelicalStation::handle_message(self, now, msg);
+    }
+    fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
+        HelicalStation::handle_command(self, now, cmd);
+    }
+    fn handle_timeout(&mut self, now: Duration) {
+        HelicalStation::handle_timeout(self, now);
+    }
+    fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        self.bus_lost(now, state);
+    }
+    fn handle_bus_restored(&mut self, now: Duration) {
+        self.bus_restored(now);
+    }
+    fn handle_stall(&mut self, now: Duration, gap: Duration) {
+        HelicalStation::handle_stall(self, now, gap);
+    }
+    fn poll_timeout(&self) -> Option<Duration> {
+        HelicalStation::poll_timeout(self)
+    }
+    fn poll_output(&mut self) -> Option<Output> {
+        self.link.poll_output()
     }
 }

@@ -165,6 +165,21 @@ pub enum FitFlag {
     YieldStressOutOfRange,
 }
 
+impl FitFlag {
+    /// The flag's name in a record (`flow_range_too_narrow`, …): its serde
+    /// name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FitFlag::FlowRangeTooNarrow => "flow_range_too_narrow",
+            FitFlag::OutliersRejected => "outliers_rejected",
+            FitFlag::Turbulent => "turbulent",
+            FitFlag::EndLossUnresolved => "end_loss_unresolved",
+            FitFlag::YieldStressNotTested => "yield_stress_not_tested",
+            FitFlag::YieldStressOutOfRange => "yield_stress_out_of_range",
+        }
+    }
+}
+
 /// Why no fit was made.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum FitError {
@@ -1502,6 +1517,20 @@ fn kozicki_ab(alpha: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_fit_flag_is_named_as_serde_names_it() {
+        for f in [
+            FitFlag::FlowRangeTooNarrow,
+            FitFlag::OutliersRejected,
+            FitFlag::Turbulent,
+            FitFlag::EndLossUnresolved,
+            FitFlag::YieldStressNotTested,
+            FitFlag::YieldStressOutOfRange,
+        ] {
+            assert_eq!(serde_json::to_value(f).unwrap(), f.as_str(), "{f:?}");
+        }
+    }
 
     fn channel() -> Channel {
         Channel {

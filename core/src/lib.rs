@@ -2,6 +2,9 @@
 //!
 //! What this crate owns:
 //!
+//! - [`shared`]: what both station cores share (outputs, operator
+//!   commands, the bus link, liveness watches, the latch, trip handling,
+//!   the [`shared::StationCore`] trait);
 //! - [`station`]: the Marsh-funnel station core (Fig. 2.1), a sans-I/O state
 //!   machine: readings in through `handle_*`, frames, records and the next
 //!   deadline out through `poll_*`; time is an argument, never read;
@@ -31,6 +34,7 @@ pub mod helical_fit;
 pub mod multi;
 pub mod record;
 pub mod rheology;
+pub mod shared;
 pub mod station;
 pub mod stats;
 pub mod steady;
@@ -40,4 +44,5 @@ pub mod tube_fit;
 
 pub use config::StationConfig;
 pub use multi::StationSet;
+pub use shared::StationCore;
 pub use station::{OperatorCommand, Output, Station};

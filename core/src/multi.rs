@@ -1,9 +1,13 @@
 //! Several stations in one process, on one bus: frames are decoded once and
 //! routed by slot; outputs and deadlines are merged. Sans-I/O like [`Station`].
+//! Every station is driven through [`StationCore`], whatever its kind; only
+//! what one kind alone has (a calibration, a yield-stress table) looks at
+//! the kind.
 
 use crate::config::{ConfigError, StationConfig};
 use crate::helical::HelicalStation;
 use crate::record::PhaseName;
+use crate::shared::StationCore;
 use crate::station::{OperatorCommand, Output, Station};
 use protocol::{CanFrame, Message, StationSlot};
 use std::time::Duration;
@@ -18,84 +22,35 @@ pub enum AnyStation {
 }
 
 impl AnyStation {
+    /// The station as the dispatcher drives it, whatever its kind.
+    pub fn core(&self) -> &dyn StationCore {
+        match self {
+            AnyStation::Marsh(s) => s.as_ref(),
+            AnyStation::Helical(s) => s.as_ref(),
+        }
+    }
+
+    /// The station as the dispatcher drives it, whatever its kind.
+    pub fn core_mut(&mut self) -> &mut dyn StationCore {
+        match self {
+            AnyStation::Marsh(s) => s.as_mut(),
+            AnyStation::Helical(s) => s.as_mut(),
+        }
+    }
+
     /// Its slot.
     pub fn slot(&self) -> StationSlot {
-        match self {
-            AnyStation::Marsh(s) => s.slot(),
-            AnyStation::Helical(s) => s.slot(),
-        }
+        self.core().slot()
     }
 
     /// Its name.
     pub fn name(&self) -> &str {
-        match self {
-            AnyStation::Marsh(s) => &s.config().name,
-            AnyStation::Helical(s) => &s.config().name,
-        }
+        self.core().name()
     }
 
     /// Its phase.
     pub fn phase(&self) -> PhaseName {
-        match self {
-            AnyStation::Marsh(s) => s.phase(),
-            AnyStation::Helical(s) => s.phase(),
-        }
-    }
-
-    fn handle_message(&mut self, now: Duration, msg: &Message) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_message(now, msg),
-            AnyStation::Helical(s) => s.handle_message(now, msg),
-        }
-    }
-
-    fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_command(now, cmd),
-            AnyStation::Helical(s) => s.handle_command(now, cmd),
-        }
-    }
-
-    fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_bus_lost(now, state),
-            AnyStation::Helical(s) => s.handle_bus_lost(now, state),
-        }
-    }
-
-    fn handle_bus_restored(&mut self, now: Duration) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_bus_restored(now),
-            AnyStation::Helical(s) => s.handle_bus_restored(now),
-        }
-    }
-
-    fn handle_stall(&mut self, now: Duration, gap: Duration) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_stall(now, gap),
-            AnyStation::Helical(s) => s.handle_stall(now, gap),
-        }
-    }
-
-    fn handle_timeout(&mut self, now: Duration) {
-        match self {
-            AnyStation::Marsh(s) => s.handle_timeout(now),
-            AnyStation::Helical(s) => s.handle_timeout(now),
-        }
-    }
-
-    fn poll_timeout(&self) -> Option<Duration> {
-        match self {
-            AnyStation::Marsh(s) => s.poll_timeout(),
-            AnyStation::Helical(s) => s.poll_timeout(),
-        }
-    }
-
-    fn poll_output(&mut self) -> Option<Output> {
-        match self {
-            AnyStation::Marsh(s) => s.poll_output(),
-            AnyStation::Helical(s) => s.poll_output(),
-        }
+        self.core().phase()
     }
 }
 
@@ -189,7 +144,7 @@ impl StationSet {
             Ok(msg) => {
                 let Some(node) = msg.node() else { return };
                 if let Some(s) = self.stations.iter_mut().find(|s| s.slot() == node.slot) {
-                    s.handle_message(now, &msg);
+                    s.core_mut().handle_message(now, &msg);
                 }
             }
             Err(e) => {
@@ -202,7 +157,7 @@ impl StationSet {
     /// An operator command to every station.
     pub fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
         for s in &mut self.stations {
-            s.handle_command(now, cmd);
+            s.core_mut().handle_command(now, cmd);
         }
     }
 
@@ -211,7 +166,7 @@ impl StationSet {
     pub fn handle_command_for(&mut self, now: Duration, name: &str, cmd: OperatorCommand) -> bool {
         match self.stations.iter_mut().find(|s| s.name() == name) {
             Some(s) => {
-                s.handle_command(now, cmd);
+                s.core_mut().handle_command(now, cmd);
                 true
             }
             None => false,
@@ -221,14 +176,14 @@ impl StationSet {
     /// The bus went away (`down`, `bus_off`): every station to its safe state.
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
         for s in &mut self.stations {
-            s.handle_bus_lost(now, state);
+            s.core_mut().handle_bus_lost(now, state);
         }
     }
 
     /// The bus is back.
     pub fn handle_bus_restored(&mut self, now: Duration) {
         for s in &mut self.stations {
-            s.handle_bus_restored(now);
+            s.core_mut().handle_bus_restored(now);
         }
     }
 
@@ -236,14 +191,14 @@ impl StationSet {
     /// every station counts silence on the time it listened.
     pub fn handle_stall(&mut self, now: Duration, gap: Duration) {
         for s in &mut self.stations {
-            s.handle_stall(now, gap);
+            s.core_mut().handle_stall(now, gap);
         }
     }
 
     /// Timers of every station.
     pub fn handle_timeout(&mut self, now: Duration) {
         for s in &mut self.stations {
-            s.handle_timeout(now);
+            s.core_mut().handle_timeout(now);
         }
     }
 
@@ -280,7 +235,7 @@ impl StationSet {
     pub fn poll_timeout(&self) -> Option<Duration> {
         self.stations
             .iter()
-            .filter_map(AnyStation::poll_timeout)
+            .filter_map(|s| s.core().poll_timeout())
             .min()
     }
 
@@ -290,7 +245,7 @@ impl StationSet {
         for _ in 0..n {
             let i = self.next_output % n;
             self.next_output = self.next_output.wrapping_add(1);
-            if let Some(o) = self.stations[i].poll_output() {
+            if let Some(o) = self.stations[i].core_mut().poll_output() {
                 return Some(o);
             }
         }

@@ -480,23 +480,41 @@ impl Interlock {
         }
     }
 
-    /// What makes two trips the same cause (kind and component, not the
-    /// reading): a station reports each cause once until it is restarted.
-    pub fn key(&self) -> String {
+    /// What makes two trips the same cause (kind, component and channel,
+    /// not the reading): a station reports each cause once until it is
+    /// restarted.
+    pub fn key(&self) -> InterlockKey {
         let component = match self {
             Interlock::ActuatorMismatch { component, .. }
             | Interlock::InstrumentSilent { component, .. }
             | Interlock::SensorFault { component }
-            | Interlock::ChannelOverpressure { component, .. } => component.as_str(),
-            _ => "",
+            | Interlock::ChannelOverpressure { component, .. } => Some(component.clone()),
+            _ => None,
         };
-        let channel = if let Interlock::InstrumentSilent { channel, .. } = self {
-            channel
-        } else {
-            ""
+        let channel = match self {
+            Interlock::InstrumentSilent { channel, .. } => Some(*channel),
+            _ => None,
         };
-        format!("{:?}{component}{channel}", std::mem::discriminant(self))
+        InterlockKey {
+            kind: self.kind(),
+            component,
+            channel,
+        }
     }
+}
+
+/// One cause of a trip, as the latch keeps it ([`Interlock::key`]): which
+/// interlock, and the component and channel where the interlock has one
+/// (`PG8`, `data`); two trips of one key are one cause.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct InterlockKey {
+    /// Which interlock.
+    pub kind: InterlockKind,
+    /// The component's tag (`PG8`, `HCV8`), for the interlocks of one
+    /// component.
+    pub component: Option<String>,
+    /// `data` or `heartbeat`, for a silent instrument.
+    pub channel: Option<&'static str>,
 }
 
 /// A fault record: which interlock, when, in which phase.
@@ -535,7 +553,7 @@ pub struct PhaseChange {
 }
 
 /// A station's own re-arm after transient faults (module
-/// `station::rearm`): what had latched and why it is trusted again.
+/// `shared::rearm`): what had latched and why it is trusted again.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Rearmed {
     /// The transient causes it had latched (`PG8 data`, `HPG2 heartbeat`).

@@ -42,7 +42,7 @@
 //! reporting its commanded state within its travel allowance, a required
 //! instrument silent (data or heartbeat), a required instrument reporting a
 //! sensor fault, and a phase exceeding its timeout. Each sends the safe state
-//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`FaultRecord`]; the
+//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`crate::record::FaultRecord`]; the
 //! station stays Faulted until the operator starts it again, except after a
 //! transient fault (an instrument silent, then heard again), which re-arms on
 //! its own after `rearm_after_s` of health, at most `rearm_max_per_hour`
@@ -50,86 +50,21 @@
 //! bus is back.
 
 mod actuators;
-mod bus;
 mod gel;
-mod rearm;
-mod watch;
 
+pub use crate::shared::{OperatorCommand, Output, StationCore, REARM_AFTER_MAX_S};
 pub use actuators::{Pattern, Report, SWITCHED};
 
 use crate::config::{ConfigError, StationConfig};
-use crate::record::{
-    CycleRecord, FaultRecord, Flag, Interlock, PhaseChange, PhaseName, StepRecord,
-};
+use crate::record::{CycleRecord, Flag, Interlock, PhaseName, StepRecord};
 use crate::rheology::{self, DensityInputs, FlowCurveSetup, StepMeans, TubeGeometry};
+use crate::shared::{rounding_steps, Latch, Link, Machine, Nodes, RearmPolicy};
 use crate::steady::{Stats, SteadyWindow};
 use crate::step_plan::{self, Learned, PlanLimits, StepPlanMode, StepSource};
 use crate::temperature::{TemperatureSpan, TemperatureTrend, ThermalHistory};
 use actuators::Actuators;
-pub(crate) use bus::BusLink;
-use protocol::{CanFrame, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
-pub(crate) use rearm::{Rearm, RearmPolicy};
-use std::collections::VecDeque;
+use protocol::{CanFrame, Component, Message, Reading, StationSlot};
 use std::time::Duration;
-pub(crate) use watch::{Arrival, Watch};
-
-/// The longest `rearm_after_s` a config may give (a day).
-pub const REARM_AFTER_MAX_S: f64 = crate::config::DURATION_MAX_S;
-
-impl RearmPolicy {
-    /// The policy of `rearm_after_s` and `rearm_max_per_hour` (validated:
-    /// 0 to [`REARM_AFTER_MAX_S`]; anything else never re-arms).
-    pub(crate) fn from_config(rearm_after_s: f64, max_per_hour: u32) -> Self {
-        match Duration::try_from_secs_f64(rearm_after_s) {
-            Ok(after) if rearm_after_s <= REARM_AFTER_MAX_S => RearmPolicy {
-                after,
-                max_per_hour,
-            },
-            _ => RearmPolicy {
-                after: Duration::ZERO,
-                max_per_hour: 0,
-            },
-        }
-    }
-}
-
-/// Operator commands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OperatorCommand {
-    /// Start cycling (after the configured start delay); also clears a latched fault.
-    Start,
-    /// Finish the cycle in progress (return and vent), then go idle.
-    Stop,
-    /// Go to the safe state now.
-    Abort,
-}
-
-/// What the station wants done.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Output {
-    /// Put this frame on the bus.
-    Transmit(CanFrame),
-    /// A finished cycle's measurement.
-    Record(Box<CycleRecord>),
-    /// A finished helical-station interval.
-    Interval(Box<crate::record::IntervalRecord>),
-    /// An interlock tripped.
-    Fault(FaultRecord),
-    /// The phase changed.
-    Phase(PhaseChange),
-}
-
-/// Encode commands into `Transmit` outputs. Commands are built from validated
-/// configuration; a value the wire cannot carry is logged and dropped, never
-/// sent wrong.
-pub(crate) fn transmit(out: &mut VecDeque<Output>, station: &str, msgs: Vec<Message>) {
-    for m in msgs {
-        match m.encode() {
-            Ok(f) => out.push_back(Output::Transmit(f)),
-            Err(e) => tracing::error!(%station, error = %e, "command not encodable"),
-        }
-    }
-}
 
 /// Instruments the cycle cannot run without.
 const REQUIRED: [Component; 16] = [
@@ -164,21 +99,6 @@ const PLAN_FLOW_MIN_M3_S: f64 = 1e-6;
 const PLAN_LINE_SHARE: f64 = 0.8;
 /// Share of the laminar Reynolds limit an adapted plan's top step may reach.
 const PLAN_REYNOLDS_SHARE: f64 = 0.75;
-/// One count of a flow meter's reading on the wire (the `Flow` layout).
-const FLOW_RESOLUTION_M3_S: f64 = protocol::signal::FLOW.signals[0].factor;
-/// One count of a gauge's reading on the wire (the `Pressure` layout).
-const PRESSURE_RESOLUTION_PA: f64 = protocol::signal::PRESSURE.signals[0].factor;
-
-/// The rounding a mean's standard error keeps, flow (m³/s) and pressure
-/// (Pa): the coarser of the transmitters' configured resolution and the
-/// wire's count. Both station kinds use it.
-pub(crate) fn rounding_steps(flow_resolution_m3_s: f64, pressure_resolution_pa: f64) -> (f64, f64) {
-    (
-        flow_resolution_m3_s.max(FLOW_RESOLUTION_M3_S),
-        pressure_resolution_pa.max(PRESSURE_RESOLUTION_PA),
-    )
-}
-
 /// Absolute steadiness tolerances: Δp (Pa), flow (m³/s), mass (kg), level (m).
 const STEADY_ABS_DP_PA: f64 = 1.0;
 const STEADY_ABS_FLOW_M3_S: f64 = 2e-9;
@@ -364,18 +284,14 @@ pub struct Station {
     calibrating: bool,
     /// The calibration in progress, which its cycles' records feed.
     calibration_run: Option<crate::calibration::CalibrationRun>,
-    slot: StationSlot,
+    /// Slot, nodes, liveness, bus, latch and outputs (module
+    /// [`crate::shared`]).
+    link: Link,
     phase: Phase,
     phase_since: Duration,
     cycle: u64,
-    watches: [Watch; REQUIRED.len()],
     latest: Latest,
     actuators: Actuators,
-    raised: Vec<String>,
-    /// Whether the latch may re-arm itself (transient faults only).
-    rearm: Rearm,
-    /// The re-arm the next phase change carries.
-    rearmed: Option<crate::record::Rearmed>,
     stop_requested: bool,
     /// Mass and level at the last rest, for the tare check.
     last_rest: Option<(f64, f64)>,
@@ -384,9 +300,6 @@ pub struct Station {
     /// The last cycle's record, held until strain gauge 19's zero is
     /// confirmed at the next rest (its density depends on that zero).
     unconfirmed: Option<Box<CycleRecord>>,
-    lost_frames: u64,
-    /// Measurements dropped as duplicates or overtaken (not news).
-    repeated_frames: u64,
     lost_at_fill_start: u64,
     /// The lowest level 14 has read since the inlet last closed (`None`
     /// while filling): a level above high-high is an overfill while filling,
@@ -404,8 +317,6 @@ pub struct Station {
     thermal: ThermalHistory,
     /// When the gels were last taken (module `gel`).
     gel_schedule: gel::GelSchedule,
-    bus: BusLink,
-    out: VecDeque<Output>,
 }
 
 fn secs(d: Duration) -> f64 {
@@ -458,7 +369,25 @@ impl Station {
     pub fn new(cfg: StationConfig, now: Duration) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let slot = cfg.station_slot()?;
-        let watch = Watch::new(now);
+        let use_gauge11 = cfg.use_gauge11;
+        let link = Link::new(
+            cfg.name.clone(),
+            slot,
+            Nodes {
+                all: &Component::MARSH,
+                required: &REQUIRED,
+                // Any node of the slot: a heartbeat not operational is
+                // answered with a start, a reading handled.
+                heard: |_| true,
+            },
+            |c| c != Component::Gauge11 || use_gauge11,
+            (cfg.data_timeout_s, cfg.heartbeat_timeout_s),
+            Latch::new(RearmPolicy::from_config(
+                cfg.rearm_after_s,
+                cfg.rearm_max_per_hour,
+            )),
+            now,
+        );
         let actuators = Actuators::new(
             slot,
             now,
@@ -467,22 +396,16 @@ impl Station {
             cfg.gas_line_setpoint_pa,
         );
         let mut st = Station {
-            slot,
+            link,
             phase: Phase::Idle { start_at: None },
             phase_since: now,
             cycle: 0,
-            watches: [watch; REQUIRED.len()],
             latest: Latest::default(),
             actuators,
-            raised: Vec::new(),
-            rearm: Rearm::default(),
-            rearmed: None,
             stop_requested: false,
             last_rest: None,
             last_density_kg_m3: None,
             unconfirmed: None,
-            lost_frames: 0,
-            repeated_frames: 0,
             lost_at_fill_start: 0,
             plan: cfg.fill_steps_pa.clone(),
             plan_source: match cfg.step_plan {
@@ -493,8 +416,6 @@ impl Station {
             drained: false,
             thermal: ThermalHistory::default(),
             gel_schedule: gel::GelSchedule::default(),
-            bus: BusLink::default(),
-            out: VecDeque::new(),
             calibration: crate::calibration::CalibrationCite::nominal(&cfg),
             calibrating: false,
             calibration_run: None,
@@ -504,32 +425,13 @@ impl Station {
         Ok(st)
     }
 
-    /// NMT start to every node and every command again.
-    fn start_nodes(&mut self, now: Duration) {
-        let slot = self.slot;
-        let mut msgs: Vec<Message> = Component::MARSH
-            .iter()
-            .map(|&c| Message::Nmt {
-                command: NmtCommand::Start,
-                target_node: Node::new(slot, c).id(),
-            })
-            .collect();
-        self.actuators.all_commands(&mut msgs);
-        self.actuators.refresh_due(now, &mut Vec::new());
-        self.send(msgs);
-    }
-
     /// The bus went away (`state`: `down` or `bus_off`, from the transport):
     /// trip to the safe state, and judge no silent instrument or unconfirmed
     /// actuator until it is back. The safe commands are queued as always; the
     /// shell cannot deliver them, so the rig's nodes must fall back on their
     /// own (they do when the station's command refresh stops).
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
-            && !self.stop_requested;
-        if let Some((interlock, message)) = self.bus.lose(state, running) {
-            self.trip(now, interlock, message);
-        }
+        self.bus_lost(now, state);
     }
 
     /// The bus is back: restart every node, send every command again, count
@@ -537,25 +439,7 @@ impl Station {
     /// and the bus loss is its only latched fault, it starts again after
     /// `bus_resume_s` with a clean cycle; otherwise it stays as it is.
     pub fn handle_bus_restored(&mut self, now: Duration) {
-        let Some(resume) = self.bus.restore() else {
-            return;
-        };
-        for w in &mut self.watches {
-            *w = Watch::new(now);
-        }
-        self.actuators.restart_allowance(now);
-        self.start_nodes(now);
-        if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
-            self.raised.clear();
-            let start_at = now + crate::config::saturating_duration_s(self.cfg.bus_resume_s);
-            self.transition(
-                now,
-                Phase::Idle {
-                    start_at: Some(start_at),
-                },
-                Pattern::SAFE,
-            );
-        }
+        self.bus_restored(now);
     }
 
     /// The shell could not listen for `gap` up to `now` (its own loop
@@ -566,9 +450,7 @@ impl Station {
     /// still trips at once, and an instrument that stays silent trips its
     /// bound after listening resumed.
     pub fn handle_stall(&mut self, now: Duration, gap: Duration) {
-        for w in &mut self.watches {
-            w.excuse(gap, now);
-        }
+        self.link.excuse(gap, now);
         self.actuators.excuse(gap, now);
     }
 
@@ -579,7 +461,7 @@ impl Station {
 
     /// The bus slot this station owns.
     pub fn slot(&self) -> StationSlot {
-        self.slot
+        self.link.slot
     }
 
     /// The current phase.
@@ -657,28 +539,27 @@ impl Station {
     }
 
     pub fn lost_frames(&self) -> u64 {
-        self.lost_frames
+        self.link.lost_frames
     }
 
     /// Measurements dropped since start as duplicates or as older than one
     /// already used (frames out of order).
     pub fn repeated_frames(&self) -> u64 {
-        self.repeated_frames
+        self.link.repeated_frames
     }
 
     /// Next output, if any.
     pub fn poll_output(&mut self) -> Option<Output> {
-        self.out.pop_front()
+        self.link.poll_output()
     }
 
     fn send(&mut self, msgs: Vec<Message>) {
-        transmit(&mut self.out, &self.cfg.name, msgs);
+        self.link.send(msgs);
     }
 
     /// The earliest time [`Station::handle_timeout`] has work to do.
     pub fn poll_timeout(&self) -> Option<Duration> {
-        let bus_lost = self.bus.is_lost();
-        let mut t = if bus_lost {
+        let mut t = if self.link.bus.is_lost() {
             self.actuators.next_refresh()
         } else {
             self.actuators.deadline()
@@ -691,7 +572,7 @@ impl Station {
                 }
             }
             Phase::Faulted => {
-                if let Some(d) = self.rearm.deadline(self.rearm_policy()) {
+                if let Some(d) = self.link.latch.deadline() {
                     t = t.min(d);
                 }
             }
@@ -712,21 +593,10 @@ impl Station {
             Phase::Return { .. } => t = t.min(phase_timeout(self.cfg.return_timeout_s)),
             Phase::Vent => t = t.min(phase_timeout(self.cfg.vent_timeout_s)),
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for (i, w) in self.watches.iter().enumerate() {
-            if !self.required(REQUIRED[i]) || bus_lost {
-                continue;
-            }
-            if let Some(d) = w.deadline(data, hb) {
-                t = t.min(d);
-            }
+        if let Some(d) = self.link.watch_deadline() {
+            t = t.min(d);
         }
         Some(t)
-    }
-
-    fn required(&self, c: Component) -> bool {
-        c != Component::Gauge11 || self.cfg.use_gauge11
     }
 
     /// An operator command.
@@ -734,8 +604,7 @@ impl Station {
         match cmd {
             OperatorCommand::Start => match self.phase {
                 Phase::Idle { .. } | Phase::Faulted => {
-                    self.raised.clear();
-                    self.rearm.cleared();
+                    self.link.latch.clear();
                     self.stop_requested = false;
                     let start_at =
                         now + crate::config::saturating_duration_s(self.cfg.start_delay_s);
@@ -778,23 +647,11 @@ impl Station {
         let mut msgs = Vec::new();
         self.actuators.refresh_due(now, &mut msgs);
         self.send(msgs);
-        let bus_lost = self.bus.is_lost();
-        if !bus_lost {
+        if !self.link.bus.is_lost() {
             self.check_actuators(now);
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for (i, &c) in REQUIRED.iter().enumerate() {
-            if !self.required(c) || bus_lost {
-                continue;
-            }
-            for (interlock, message) in self.watches[i].silences(c, now, data, hb) {
-                self.trip(now, interlock, message);
-            }
-        }
-        if matches!(self.phase, Phase::Faulted) && self.rearm.pending() {
-            self.poll_rearm(now);
-        }
+        self.trip_silences(now);
+        self.poll_rearm(now);
         let elapsed = secs(now.saturating_sub(self.phase_since));
         let timeout = |name: PhaseName, limit: f64| (elapsed >= limit).then_some(name);
         let timed_out = match &self.phase {
@@ -849,29 +706,6 @@ impl Station {
         }
     }
 
-    fn rearm_policy(&self) -> RearmPolicy {
-        RearmPolicy::from_config(self.cfg.rearm_after_s, self.cfg.rearm_max_per_hour)
-    }
-
-    /// Latched on transient faults only: re-arm once every required
-    /// instrument has been heard for `rearm_after_s` (module `rearm`).
-    fn poll_rearm(&mut self, now: Duration) {
-        let healthy = !self.bus.is_lost()
-            && REQUIRED
-                .iter()
-                .zip(&self.watches)
-                .all(|(&c, w)| !self.required(c) || w.healthy());
-        let policy = self.rearm_policy();
-        if let Some((rearmed, resume)) = self.rearm.poll(now, healthy, policy) {
-            tracing::info!(station = %self.cfg.name, causes = ?rearmed.causes, "re-armed after transient faults");
-            self.raised.clear();
-            self.stop_requested = false;
-            self.rearmed = Some(rearmed);
-            let start_at = resume.then_some(now);
-            self.transition(now, Phase::Idle { start_at }, Pattern::SAFE);
-        }
-    }
-
     /// Trip on every actuator whose report has disagreed with its command for
     /// longer than the travel allowance.
     fn check_actuators(&mut self, now: Duration) {
@@ -903,41 +737,8 @@ impl Station {
 
     /// A decoded message from the bus, received at `now`.
     pub fn handle_message(&mut self, now: Duration, msg: &Message) {
-        let Some(node) = msg.node() else { return };
-        if node.slot != self.slot {
-            return;
-        }
-        let idx = REQUIRED.iter().position(|&c| c == node.component);
-        match *msg {
-            Message::Heartbeat { state, .. } => {
-                if let Some(i) = idx {
-                    self.watches[i].heartbeat(now);
-                }
-                if state != NmtState::Operational {
-                    self.send(vec![Message::Nmt {
-                        command: NmtCommand::Start,
-                        target_node: node.id(),
-                    }]);
-                }
-            }
-            Message::Measurement { seq, reading, .. } => {
-                if let Some(i) = idx {
-                    match self.watches[i].data(now, seq) {
-                        watch::Arrival::Fresh { lost } => self.lost_frames += lost,
-                        watch::Arrival::Late => {
-                            self.lost_frames = self.lost_frames.saturating_sub(1);
-                            self.repeated_frames += 1;
-                            return;
-                        }
-                        watch::Arrival::Repeat => {
-                            self.repeated_frames += 1;
-                            return;
-                        }
-                    }
-                }
-                self.handle_reading(now, node.component, reading, idx.is_some());
-            }
-            _ => {}
+        if let Some((c, reading, required)) = self.link.arrival(now, msg) {
+            self.handle_reading(now, c, reading, required);
         }
     }
 
@@ -1275,7 +1076,7 @@ impl Station {
     fn flush_unconfirmed(&mut self) {
         if let Some(mut record) = self.unconfirmed.take() {
             record.flags.push(Flag::DensityUnconfirmed);
-            self.out.push_back(Output::Record(record));
+            self.link.push(Output::Record(record));
         }
     }
 
@@ -1292,15 +1093,7 @@ impl Station {
         }
         self.send(msgs);
         let to = self.phase.name();
-        tracing::debug!(station = %self.cfg.name, ?from, ?to, t = secs(now), "phase");
-        self.out.push_back(Output::Phase(PhaseChange {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            from,
-            to,
-            cycle: self.cycle,
-            rearmed: self.rearmed.take(),
-        }));
+        self.link.phase_change(now, from, to, self.cycle);
     }
 
     fn enter_rest(&mut self, now: Duration) {
@@ -1384,13 +1177,13 @@ impl Station {
             if moved {
                 withdraw_density(&mut record, Flag::TareMoved);
             }
-            self.out.push_back(Output::Record(record));
+            self.link.push(Output::Record(record));
         }
         let flags = Vec::new();
         self.last_rest = Some((m.mean(), l.mean()));
         self.drained = false;
         self.cycle += 1;
-        self.lost_at_fill_start = self.lost_frames;
+        self.lost_at_fill_start = self.link.lost_frames;
         let w = self.cfg.steady_window_s;
         let fill = Fill {
             baseline,
@@ -1617,7 +1410,7 @@ impl Station {
         if record.density_kg_m3.is_some() || record.density_flow_meter_kg_m3.is_some() {
             self.unconfirmed = Some(Box::new(record));
         } else {
-            self.out.push_back(Output::Record(Box::new(record)));
+            self.link.push(Output::Record(Box::new(record)));
         }
         self.transition(now, Phase::Pressurise { drain: false }, Pattern::PRESSURISE);
     }
@@ -1792,7 +1585,10 @@ impl Station {
                 flags.push(Flag::ModelMisfit);
             }
         }
-        let lost = self.lost_frames.saturating_sub(self.lost_at_fill_start);
+        let lost = self
+            .link
+            .lost_frames
+            .saturating_sub(self.lost_at_fill_start);
         if lost > 0 {
             flags.push(Flag::FramesLost);
         }
@@ -1948,33 +1744,98 @@ impl Station {
             None => {}
         }
     }
+}
 
-    /// Trip an interlock: safe state, fault record (once per cause until the
-    /// operator starts the station again).
-    fn trip(&mut self, now: Duration, interlock: Interlock, message: String) {
-        let key = interlock.key();
-        if self.raised.contains(&key) {
-            return;
-        }
-        self.raised.push(key);
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
-            && !self.stop_requested;
-        self.rearm.tripped(&interlock, running);
-        // The last cycle's record, still waiting for a rest that will not
-        // come now, goes out before the fault (it is that cycle's).
+impl Machine for Station {
+    fn link(&self) -> &Link {
+        &self.link
+    }
+
+    fn link_mut(&mut self) -> &mut Link {
+        &mut self.link
+    }
+
+    fn phase_name(&self) -> PhaseName {
+        self.phase.name()
+    }
+
+    fn running(&self) -> bool {
+        !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
+            && !self.stop_requested
+    }
+
+    /// The last cycle's record, still waiting for a rest that will not come
+    /// now, goes out before the fault (it is that cycle's).
+    fn before_fault(&mut self) {
         self.flush_unconfirmed();
-        let phase = self.phase.name();
-        tracing::warn!(station = %self.cfg.name, ?phase, %message, "interlock");
-        self.out.push_back(Output::Fault(FaultRecord {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            phase,
-            interlock,
-            message,
-        }));
+    }
+
+    fn to_safe(&mut self, now: Duration) {
         self.stop_requested = false;
         if !matches!(self.phase, Phase::Faulted) {
             self.transition(now, Phase::Faulted, Pattern::SAFE);
         }
+    }
+
+    fn command_all(&mut self, now: Duration) {
+        let mut msgs = Vec::new();
+        self.actuators.all_commands(&mut msgs);
+        self.actuators.refresh_due(now, &mut Vec::new());
+        self.send(msgs);
+    }
+
+    fn restart_allowance(&mut self, now: Duration) {
+        self.actuators.restart_allowance(now);
+    }
+
+    fn unlatch(&mut self, now: Duration, start_at: Option<Duration>) {
+        self.stop_requested = false;
+        self.transition(now, Phase::Idle { start_at }, Pattern::SAFE);
+    }
+
+    fn bus_resume_s(&self) -> f64 {
+        self.cfg.bus_resume_s
+    }
+}
+
+impl StationCore for Station {
+    fn name(&self) -> &str {
+        &self.cfg.name
+    }
+    fn slot(&self) -> StationSlot {
+        self.link.slot
+    }
+    fn phase(&self) -> PhaseName {
+        self.phase.name()
+    }
+    fn lost_frames(&self) -> u64 {
+        self.link.lost_frames
+    }
+    fn repeated_frames(&self) -> u64 {
+        self.link.repeated_frames
+    }
+    fn handle_message(&mut self, now: Duration, msg: &Message) {
+        Station::handle_message(self, now, msg);
+    }
+    fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
+        Station::handle_command(self, now, cmd);
+    }
+    fn handle_timeout(&mut self, now: Duration) {
+        Station::handle_timeout(self, now);
+    }
+    fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        self.bus_lost(now, state);
+    }
+    fn handle_bus_restored(&mut self, now: Duration) {
+        self.bus_restored(now);
+    }
+    fn handle_stall(&mut self, now: Duration, gap: Duration) {
+        Station::handle_stall(self, now, gap);
+    }
+    fn poll_timeout(&self) -> Option<Duration> {
+        Station::poll_timeout(self)
+    }
+    fn poll_output(&mut self) -> Option<Output> {
+        self.link.poll_output()
     }
 }

@@ -46,11 +46,4 @@ impl BusLink {
         self.lost = false;
         Some(std::mem::take(&mut self.resume))
     }
-
-    /// Whether `raised` (the keys of the interlocks latched since the last
-    /// start) holds the bus loss and nothing else: only then is resuming safe.
-    pub(crate) fn only_cause(raised: &[String]) -> bool {
-        let key = Interlock::BusLost { state: "" }.key();
-        !raised.is_empty() && raised.iter().all(|k| *k == key)
-    }
 }

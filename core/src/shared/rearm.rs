@@ -12,11 +12,15 @@
 //! as a hazard does. Each re-arm goes out on the phase change that leaves
 //! `faulted`, so it is stored with it.
 //!
-//! This module decides when; the cores own the latch and the transition.
+//! This module decides when; the latch ([`super::Latch`]) holds it, and the
+//! cores make the transition.
 
 use crate::record::{Interlock, Rearmed};
 use std::collections::VecDeque;
 use std::time::Duration;
+
+/// The longest `rearm_after_s` a config may give (a day).
+pub const REARM_AFTER_MAX_S: f64 = crate::config::DURATION_MAX_S;
 
 /// An hour, the span of the re-arm cap.
 const HOUR: Duration = Duration::from_secs(3600);
@@ -28,6 +32,23 @@ pub(crate) struct RearmPolicy {
     pub(crate) after: Duration,
     /// Re-arms allowed in any hour (0: every fault latches).
     pub(crate) max_per_hour: u32,
+}
+
+impl RearmPolicy {
+    /// The policy of `rearm_after_s` and `rearm_max_per_hour` (validated:
+    /// 0 to [`REARM_AFTER_MAX_S`]; anything else never re-arms).
+    pub(crate) fn from_config(rearm_after_s: f64, max_per_hour: u32) -> Self {
+        match Duration::try_from_secs_f64(rearm_after_s) {
+            Ok(after) if rearm_after_s <= REARM_AFTER_MAX_S => RearmPolicy {
+                after,
+                max_per_hour,
+            },
+            _ => RearmPolicy {
+                after: Duration::ZERO,
+                max_per_hour: 0,
+            },
+        }
+    }
 }
 
 /// What the latch holds, for the re-arm: which transient causes, and whether
