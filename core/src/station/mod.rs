@@ -42,12 +42,25 @@
 //! reporting its commanded state within its travel allowance, a required
 //! instrument silent (data or heartbeat), a required instrument reporting a
 //! sensor fault, and a phase exceeding its timeout. Each sends the safe state
-//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`crate::record::FaultRecord`]; the
-//! station stays Faulted until the operator starts it again, except after a
+//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`crate::record::FaultRecord`];
+//! the station stays Faulted until the operator starts it again, except after a
 //! transient fault (an instrument silent, then heard again), which re-arms on
 //! its own after `rearm_after_s` of health, at most `rearm_max_per_hour`
-//! times an hour (module `rearm`), and the bus loss, which resumes when the
-//! bus is back.
+//! times an hour (module `shared::rearm`), and the bus loss, which resumes
+//! when the bus is back.
+//!
+//! # How a reading goes through
+//!
+//! What both station kinds do alike (the slot, the watches, the latch, the
+//! trip, the bus's loss and return) is module [`crate::shared`]'s. A
+//! reading that is news goes through three steps here, each once:
+//! bookkeeping (`book`: the last values, the actuators' reports, the
+//! phase's windows), the interlocks (`interlocks`), and the phase's own
+//! handler (`rest`, `fill`, `weigh`, `pressurise`, `return_to_line`,
+//! `vent`), which takes the phase's data and returns the next phase
+//! (`Next`: stay, go on, or trip). A phase knows its valves
+//! (`Phase::valves`) and its time limit (`Phase::limit_s`), so a
+//! transition names only the phase it goes to.
 
 mod actuators;
 mod gel;
@@ -268,6 +281,74 @@ impl Phase {
             Phase::Vent => PhaseName::Vent,
         }
     }
+
+    /// The switched actuators' pattern in this phase (Fig. 2.1): the fill
+    /// opens 6 and 10, the pressurise (of a cycle or a drain) closes 16 and
+    /// opens 13 with the compressor on, the return opens 21 as well; every
+    /// other phase is the safe state.
+    fn valves(&self) -> Pattern {
+        match self {
+            Phase::Fill(_) => Pattern::FILL,
+            Phase::Pressurise { .. } => Pattern::PRESSURISE,
+            Phase::Return { .. } => Pattern::RETURN,
+            Phase::Idle { .. }
+            | Phase::Faulted
+            | Phase::Rest(_)
+            | Phase::Weigh(_)
+            | Phase::Vent => Pattern::SAFE,
+        }
+    }
+
+    /// How long the phase may last (s) and the phase its timeout names (a
+    /// drain's pressurise and return are timed as the cycle's); none for
+    /// idle and faulted.
+    fn limit_s(&self, cfg: &StationConfig) -> Option<(PhaseName, f64)> {
+        match self {
+            Phase::Idle { .. } | Phase::Faulted => None,
+            Phase::Rest(_) => Some((PhaseName::Rest, cfg.rest_timeout_s)),
+            Phase::Fill(f) => Some((PhaseName::Fill, f.timeout_s)),
+            Phase::Weigh(_) => Some((PhaseName::Weigh, cfg.weigh_timeout_s)),
+            Phase::Pressurise { .. } => Some((PhaseName::Pressurise, cfg.pressurise_timeout_s)),
+            Phase::Return { .. } => Some((PhaseName::Return, cfg.return_timeout_s)),
+            Phase::Vent => Some((PhaseName::Vent, cfg.vent_timeout_s)),
+        }
+    }
+}
+
+/// A reading as the phases see it, once it is booked.
+#[derive(Debug, Clone, Copy)]
+enum Event {
+    /// A valve reported its position.
+    Valve,
+    /// Gauge 5, the line.
+    Line,
+    /// Gauge 8, and the tube's Δp (less gauge 11 if it is used; not zeroed).
+    Tube { pressure_pa: f64, dp_pa: f64 },
+    /// Flow meter 9 (not zeroed).
+    Flow { flow_m3_s: f64 },
+    /// Gauge 20, the tank.
+    Tank { pressure_pa: f64 },
+    /// Level transmitter 14.
+    Level { level_m: f64 },
+    /// Strain gauge 19.
+    Mass,
+    /// Level sensor 17 went or stayed wet: the tank is full.
+    Full,
+    /// Level sensor 18 reads dry: the tank is empty.
+    Empty,
+    /// Anything else the phases ignore (gas meter 3, TT26, gauge 11, ...).
+    Other,
+}
+
+/// What a phase handler decided.
+#[derive(Debug)]
+enum Next {
+    /// Stay in this phase, its data updated.
+    Stay(Phase),
+    /// Move on to this phase (a phase change; its valves are commanded).
+    Go(Phase),
+    /// Back in this phase, an interlock trips.
+    Trip(Phase, Interlock, String),
 }
 
 /// How far level 14 may rise with the inlet closed before a level above
@@ -351,6 +432,30 @@ fn withdraw_density(record: &mut CycleRecord, why: Flag) {
     if !record.flags.contains(&why) {
         record.flags.push(why);
     }
+}
+
+/// Whether a reading flags itself bad (the instruments whose sensor fault
+/// trips a required one: gauges, flow meter, level, mass, level switches).
+fn reports_sensor_fault(reading: &Reading) -> bool {
+    matches!(
+        reading,
+        Reading::Pressure {
+            sensor_fault: true,
+            ..
+        } | Reading::Flow {
+            sensor_fault: true,
+            ..
+        } | Reading::Level {
+            sensor_fault: true,
+            ..
+        } | Reading::Mass {
+            sensor_fault: true,
+            ..
+        } | Reading::LevelSwitch {
+            sensor_fault: true,
+            ..
+        }
+    )
 }
 
 fn window_stats(w: &SteadyWindow, from_s: f64) -> Stats {
@@ -564,21 +669,19 @@ impl Station {
         } else {
             self.actuators.deadline()
         };
-        let phase_timeout = |s: f64| self.phase_since + crate::config::saturating_duration_s(s);
+        if let Some((_, limit_s)) = self.phase.limit_s(&self.cfg) {
+            t = t.min(self.phase_since + crate::config::saturating_duration_s(limit_s));
+        }
         match &self.phase {
-            Phase::Idle { start_at } => {
-                if let Some(s) = start_at {
-                    t = t.min(*s);
-                }
-            }
+            Phase::Idle {
+                start_at: Some(start_at),
+            } => t = t.min(*start_at),
             Phase::Faulted => {
                 if let Some(d) = self.link.latch.deadline() {
                     t = t.min(d);
                 }
             }
-            Phase::Rest(_) => t = t.min(phase_timeout(self.cfg.rest_timeout_s)),
             Phase::Fill(f) => {
-                t = t.min(phase_timeout(f.timeout_s));
                 if let Some(d) = f.gel.deadline() {
                     t = t.min(d);
                 } else if !f.finishing || f.finish_stalled(&self.cfg) {
@@ -588,10 +691,7 @@ impl Station {
                     );
                 }
             }
-            Phase::Weigh(_) => t = t.min(phase_timeout(self.cfg.weigh_timeout_s)),
-            Phase::Pressurise { .. } => t = t.min(phase_timeout(self.cfg.pressurise_timeout_s)),
-            Phase::Return { .. } => t = t.min(phase_timeout(self.cfg.return_timeout_s)),
-            Phase::Vent => t = t.min(phase_timeout(self.cfg.vent_timeout_s)),
+            _ => {}
         }
         if let Some(d) = self.link.watch_deadline() {
             t = t.min(d);
@@ -618,7 +718,6 @@ impl Station {
                             Phase::Idle {
                                 start_at: Some(start_at),
                             },
-                            Pattern::SAFE,
                         );
                     }
                 }
@@ -628,14 +727,14 @@ impl Station {
             },
             OperatorCommand::Stop => match self.phase {
                 Phase::Idle { .. } | Phase::Rest(_) => {
-                    self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE)
+                    self.transition(now, Phase::Idle { start_at: None })
                 }
                 Phase::Faulted => {}
                 _ => self.stop_requested = true,
             },
             OperatorCommand::Abort => {
                 if !matches!(self.phase, Phase::Faulted) {
-                    self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE);
+                    self.transition(now, Phase::Idle { start_at: None });
                 }
             }
         }
@@ -653,63 +752,57 @@ impl Station {
         self.trip_silences(now);
         self.poll_rearm(now);
         let elapsed = secs(now.saturating_sub(self.phase_since));
-        let timeout = |name: PhaseName, limit: f64| (elapsed >= limit).then_some(name);
-        let timed_out = match &self.phase {
-            Phase::Idle { start_at: Some(s) } if now >= *s => {
-                self.enter_rest(now);
-                None
-            }
-            Phase::Rest(_) => timeout(PhaseName::Rest, self.cfg.rest_timeout_s),
-            Phase::Fill(f) => {
-                if elapsed >= f.timeout_s {
-                    let after_s = elapsed;
-                    self.trip(
-                        now,
-                        Interlock::OverfillTimeout { after_s },
-                        format!("fill ran {after_s:.0} s without level sensor 17"),
-                    );
-                    None
-                } else if let Some(d) = f.gel.deadline() {
-                    if now >= d {
-                        self.gel_input(now, gel::GelInput::Tick);
-                    }
-                    None
-                } else {
-                    let step_over = now
-                        >= f.step_since
-                            + crate::config::saturating_duration_s(self.cfg.step_timeout_s);
-                    if !f.finishing && step_over {
-                        self.next_step(now, false);
-                    } else if step_over && f.finish_stalled(&self.cfg) {
-                        self.raise_finish(now);
-                    }
-                    None
-                }
-            }
-            Phase::Weigh(_) => timeout(PhaseName::Weigh, self.cfg.weigh_timeout_s),
-            Phase::Pressurise { .. } => {
-                timeout(PhaseName::Pressurise, self.cfg.pressurise_timeout_s)
-            }
-            Phase::Return { .. } => timeout(PhaseName::Return, self.cfg.return_timeout_s),
-            Phase::Vent => timeout(PhaseName::Vent, self.cfg.vent_timeout_s),
-            _ => None,
-        };
-        if let Some(phase) = timed_out {
-            self.trip(
-                now,
-                Interlock::PhaseTimeout {
+        let from = self.phase.name();
+        let next = match std::mem::replace(&mut self.phase, Phase::Faulted) {
+            Phase::Idle {
+                start_at: Some(start_at),
+            } if now >= start_at => Next::Go(self.rest_phase()),
+            Phase::Fill(f) => self.fill_timers(now, f, elapsed),
+            phase => match phase.limit_s(&self.cfg) {
+                Some((name, limit_s)) if elapsed >= limit_s => Next::Trip(
                     phase,
-                    after_s: elapsed,
-                },
-                format!("{phase:?} exceeded its timeout after {elapsed:.0} s"),
-            );
+                    Interlock::PhaseTimeout {
+                        phase: name,
+                        after_s: elapsed,
+                    },
+                    format!("{name:?} exceeded its timeout after {elapsed:.0} s"),
+                ),
+                _ => Next::Stay(phase),
+            },
+        };
+        self.advance(now, from, next);
+    }
+
+    /// The fill's timers: its timeout (an overfill: level sensor 17 never
+    /// came), the running gel test's, and the step's.
+    fn fill_timers(&mut self, now: Duration, mut f: Box<Fill>, elapsed_s: f64) -> Next {
+        if elapsed_s >= f.timeout_s {
+            let message = format!("fill ran {elapsed_s:.0} s without level sensor 17");
+            let interlock = Interlock::OverfillTimeout { after_s: elapsed_s };
+            return Next::Trip(Phase::Fill(f), interlock, message);
         }
+        if let Some(d) = f.gel.deadline() {
+            if now >= d {
+                self.gel_input(now, &mut f, gel::GelInput::Tick);
+            }
+        } else {
+            let step_over =
+                now >= f.step_since + crate::config::saturating_duration_s(self.cfg.step_timeout_s);
+            if !f.finishing && step_over {
+                self.next_step(now, &mut f, false);
+            } else if step_over && f.finish_stalled(&self.cfg) {
+                self.raise_finish(now, &mut f);
+            }
+        }
+        Next::Stay(Phase::Fill(f))
     }
 
     /// Trip on every actuator whose report has disagreed with its command for
-    /// longer than the travel allowance.
-    fn check_actuators(&mut self, now: Duration) {
-        for m in self.actuators.check(now) {
+    /// longer than the travel allowance. Whether one did.
+    fn check_actuators(&mut self, now: Duration) -> bool {
+        let mismatches = self.actuators.check(now);
+        let tripped = !mismatches.is_empty();
+        for m in mismatches {
             let msg = format!(
                 "{} commanded {} but reports {}",
                 m.component, m.commanded, m.reported
@@ -721,6 +814,7 @@ impl Station {
             };
             self.trip(now, interlock, msg);
         }
+        tripped
     }
 
     /// Decode and handle a raw frame; frames of other slots and foreign or
@@ -766,35 +860,44 @@ impl Station {
         true
     }
 
+    /// A reading from instrument `c` (`required`: one the cycle cannot run
+    /// without). Booked first, then checked against the interlocks, then
+    /// handed to the phase, whose handler takes the phase's data and
+    /// returns the next phase.
     fn handle_reading(&mut self, now: Duration, c: Component, reading: Reading, required: bool) {
-        let t = secs(now);
-        match reading {
-            Reading::Pressure {
-                sensor_fault: true, ..
-            }
-            | Reading::Flow {
-                sensor_fault: true, ..
-            }
-            | Reading::Level {
-                sensor_fault: true, ..
-            }
-            | Reading::Mass {
-                sensor_fault: true, ..
-            }
-            | Reading::LevelSwitch {
-                sensor_fault: true, ..
-            } if required => {
-                self.trip(
-                    now,
-                    Interlock::SensorFault {
-                        component: c.tag().into(),
-                    },
-                    format!("{c} reports a sensor fault"),
-                );
-                return;
-            }
-            _ => {}
+        if required && reports_sensor_fault(&reading) {
+            self.trip(
+                now,
+                Interlock::SensorFault {
+                    component: c.tag().into(),
+                },
+                format!("{c} reports a sensor fault"),
+            );
+            return;
         }
+        let event = self.book(now, c, reading);
+        if self.interlocks(now, event) {
+            return;
+        }
+        let from = self.phase.name();
+        let next = match std::mem::replace(&mut self.phase, Phase::Faulted) {
+            Phase::Rest(r) => self.rest(now, r, event),
+            Phase::Fill(f) => self.fill(now, f, event),
+            Phase::Weigh(w) => self.weigh(now, w, event),
+            Phase::Pressurise { drain } => self.pressurise(drain, event),
+            Phase::Return { drain } => self.return_to_line(drain, event),
+            Phase::Vent => self.vent(event),
+            idle_or_faulted => Next::Stay(idle_or_faulted),
+        };
+        self.advance(now, from, next);
+    }
+
+    /// Bookkeeping: the reading goes where it is kept (the last values, the
+    /// actuators' reports, the still level, the phase's windows), and what
+    /// the phases and the interlocks read of it comes back.
+    fn book(&mut self, now: Duration, c: Component, reading: Reading) -> Event {
+        let t = secs(now);
+        let rel = self.cfg.steady_rel_tol;
         match (c, reading) {
             (
                 Component::ValveEv6
@@ -805,21 +908,23 @@ impl Station {
                 Reading::ValvePosition(p),
             ) => {
                 self.actuators.handle_report(now, c, Report::Valve(p));
-                self.check_actuators(now);
+                Event::Valve
             }
             (Component::Compressor12, Reading::Compressor { running, fault }) => {
                 self.actuators
                     .handle_report(now, c, Report::Compressor { running, fault });
+                Event::Other
             }
             (Component::Gauge5, Reading::Pressure { pressure_pa, .. }) => {
                 self.latest.p5_pa = Some(pressure_pa);
-                self.check_return_against_line(now);
+                Event::Line
             }
             (Component::GasMeter3, Reading::GasFlow { gas_flow_m3_s, .. }) => {
                 self.latest.gas_m3_s = Some(gas_flow_m3_s);
                 if let Phase::Fill(f) = &mut self.phase {
                     f.gas.push(gas_flow_m3_s);
                 }
+                Event::Other
             }
             (
                 Component::TemperatureTransmitter26,
@@ -836,92 +941,44 @@ impl Station {
                         f.temperature_trend.push(t, temperature_c);
                     }
                 }
+                Event::Other
             }
             (Component::Gauge11, Reading::Pressure { pressure_pa, .. }) => {
-                self.latest.p11_pa = Some(pressure_pa)
+                self.latest.p11_pa = Some(pressure_pa);
+                Event::Other
             }
             (Component::Gauge8, Reading::Pressure { pressure_pa, .. }) => {
-                // While valve 6 connects the tube to the line, gauge 8 guards the
-                // line pressure; once 6 is shut the tube sees the tank and the
-                // tank's limit applies.
-                let limit = if self.actuators.is_closed(Component::ValveEv6) {
-                    self.cfg.tank_pressure_max_pa
-                } else {
-                    self.cfg.line_pressure_max_pa
-                };
-                if pressure_pa > limit {
-                    self.trip(
-                        now,
-                        Interlock::LineOverpressure { pressure_pa },
-                        format!(
-                            "gauge 8 reads {:.0} kPa, limit {:.0} kPa",
-                            pressure_pa / 1e3,
-                            limit / 1e3
-                        ),
-                    );
-                    return;
-                }
                 let p11 = if self.cfg.use_gauge11 {
                     self.latest.p11_pa.unwrap_or(0.0)
                 } else {
                     0.0
                 };
-                let dp = pressure_pa - p11;
-                let rel = self.cfg.steady_rel_tol;
+                let dp_pa = pressure_pa - p11;
                 match &mut self.phase {
-                    Phase::Rest(r) => r.dp_zero.push(t, dp),
-                    Phase::Fill(f) if f.gel.active() => {
-                        let dp = dp - f.baseline.dp_zero_pa.0;
-                        self.gel_input(now, gel::GelInput::Dp(t, dp));
-                    }
-                    Phase::Fill(f) if !f.finishing => {
-                        f.dp.push(t, dp - f.baseline.dp_zero_pa.0);
+                    Phase::Rest(r) => r.dp_zero.push(t, dp_pa),
+                    Phase::Fill(f) if !f.gel.active() && !f.finishing => {
+                        let dp = dp_pa - f.baseline.dp_zero_pa.0;
+                        f.dp.push(t, dp);
                         if let Some(s) = &mut f.steady {
-                            admit_steady(
-                                &mut s.dp,
-                                dp - f.baseline.dp_zero_pa.0,
-                                rel,
-                                STEADY_ABS_DP_PA,
-                            );
+                            admit_steady(&mut s.dp, dp, rel, STEADY_ABS_DP_PA);
                         }
-                        self.evaluate_step(now);
                     }
                     _ => {}
                 }
+                Event::Tube { pressure_pa, dp_pa }
             }
             (Component::FlowMeter9, Reading::Flow { flow_m3_s, .. }) => {
-                let rel = self.cfg.steady_rel_tol;
                 match &mut self.phase {
                     Phase::Rest(r) => r.flow_zero.push(t, flow_m3_s),
                     Phase::Fill(f) => {
                         let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
                         f.volume.push(t, q);
                         f.last_flow_m3_s = q;
-                        // The third barrier against an overfill, independent
-                        // of LS17 and LT14: the flow meter's volume alone may
-                        // not exceed the tank up to its high-high level.
-                        let limit_m3 = self.cfg.level_high_high_m * self.cfg.tank_area_m2;
-                        let volume_m3 = f.volume.volume_m3;
-                        if volume_m3 > limit_m3 {
-                            self.trip(
-                                now,
-                                Interlock::OverfillVolume { volume_m3 },
-                                format!(
-                                    "flow meter 9 counted {:.3} L into the tank, more than its {:.3} L up to high-high",
-                                    volume_m3 * 1e3,
-                                    limit_m3 * 1e3
-                                ),
-                            );
-                            return;
-                        }
-                        if f.gel.active() {
-                            self.gel_input(now, gel::GelInput::Flow(t, q));
-                        } else if !f.finishing {
+                        if !f.gel.active() && !f.finishing {
                             f.flow.push(t, q);
                             if let Some(s) = &mut f.steady {
                                 admit_steady(&mut s.flow, q, rel, STEADY_ABS_FLOW_M3_S);
                             }
-                            self.evaluate_step(now);
                         }
                     }
                     Phase::Weigh(w) => {
@@ -930,8 +987,109 @@ impl Station {
                     }
                     _ => {}
                 }
+                Event::Flow { flow_m3_s }
             }
             (Component::Gauge20, Reading::Pressure { pressure_pa, .. }) => {
+                self.latest.p20_pa = Some(pressure_pa);
+                if let Phase::Rest(r) = &mut self.phase {
+                    r.tank_pa.push(t, pressure_pa);
+                }
+                Event::Tank { pressure_pa }
+            }
+            (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
+                self.still_level_m = match self.phase {
+                    Phase::Fill(_) => None,
+                    _ => Some(self.still_level_m.map_or(level_m, |l| l.min(level_m))),
+                };
+                match &mut self.phase {
+                    Phase::Rest(r) => r.level.push(t, level_m),
+                    Phase::Weigh(w) => {
+                        w.level.push(t, level_m);
+                        if w.mass_settled {
+                            w.level_trend.push(t, level_m);
+                        }
+                    }
+                    _ => {}
+                }
+                Event::Level { level_m }
+            }
+            (Component::StrainGauge19, Reading::Mass { mass_kg, .. }) => {
+                match &mut self.phase {
+                    Phase::Rest(r) => r.mass.push(t, mass_kg),
+                    Phase::Weigh(w) => {
+                        w.mass.push(t, mass_kg);
+                        w.mass_trend.push(t, mass_kg);
+                    }
+                    _ => {}
+                }
+                Event::Mass
+            }
+            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet, .. }) => {
+                self.latest.ls17_wet = Some(wet);
+                if wet {
+                    Event::Full
+                } else {
+                    Event::Other
+                }
+            }
+            (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => Event::Empty,
+            _ => Event::Other,
+        }
+    }
+
+    /// The interlocks a reading can trip, whatever the phase (module docs,
+    /// "Interlocks"); whether one tripped.
+    fn interlocks(&mut self, now: Duration, event: Event) -> bool {
+        match event {
+            Event::Valve => self.check_actuators(now),
+            Event::Line => self.check_return_against_line(now),
+            Event::Tube { pressure_pa, .. } => {
+                // While valve 6 connects the tube to the line, gauge 8 guards the
+                // line pressure; once 6 is shut the tube sees the tank and the
+                // tank's limit applies.
+                let limit = if self.actuators.is_closed(Component::ValveEv6) {
+                    self.cfg.tank_pressure_max_pa
+                } else {
+                    self.cfg.line_pressure_max_pa
+                };
+                if pressure_pa <= limit {
+                    return false;
+                }
+                self.trip(
+                    now,
+                    Interlock::LineOverpressure { pressure_pa },
+                    format!(
+                        "gauge 8 reads {:.0} kPa, limit {:.0} kPa",
+                        pressure_pa / 1e3,
+                        limit / 1e3
+                    ),
+                );
+                true
+            }
+            Event::Flow { .. } => {
+                // The third barrier against an overfill, independent of
+                // LS17 and LT14: the flow meter's volume alone may not
+                // exceed the tank up to its high-high level.
+                let Phase::Fill(f) = &self.phase else {
+                    return false;
+                };
+                let limit_m3 = self.cfg.level_high_high_m * self.cfg.tank_area_m2;
+                let volume_m3 = f.volume.volume_m3;
+                if volume_m3 <= limit_m3 {
+                    return false;
+                }
+                self.trip(
+                    now,
+                    Interlock::OverfillVolume { volume_m3 },
+                    format!(
+                        "flow meter 9 counted {:.3} L into the tank, more than its {:.3} L up to high-high",
+                        volume_m3 * 1e3,
+                        limit_m3 * 1e3
+                    ),
+                );
+                true
+            }
+            Event::Tank { pressure_pa } => {
                 if pressure_pa > self.cfg.tank_pressure_max_pa {
                     self.trip(
                         now,
@@ -942,44 +1100,11 @@ impl Station {
                             self.cfg.tank_pressure_max_pa / 1e3
                         ),
                     );
-                    return;
+                    return true;
                 }
-                self.latest.p20_pa = Some(pressure_pa);
-                if self.check_return_against_line(now) {
-                    return;
-                }
-                match &mut self.phase {
-                    Phase::Rest(r) => r.tank_pa.push(t, pressure_pa),
-                    Phase::Pressurise { drain } => {
-                        let drain = *drain;
-                        // Without a line reading the return would be a guess: wait.
-                        if let Some(line) = self.latest.p5_pa {
-                            if pressure_pa >= line + self.cfg.return_margin_pa {
-                                self.transition(now, Phase::Return { drain }, Pattern::RETURN);
-                            }
-                        }
-                    }
-                    Phase::Vent if pressure_pa < self.cfg.vent_atmospheric_pa => {
-                        if self.stop_requested {
-                            self.stop_requested = false;
-                            self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE);
-                        } else {
-                            self.enter_rest(now);
-                        }
-                    }
-                    _ => {}
-                }
+                self.check_return_against_line(now)
             }
-            (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
-                let filling = matches!(self.phase, Phase::Fill(_));
-                self.still_level_m = if filling {
-                    None
-                } else {
-                    Some(self.still_level_m.map_or(level_m, |l| l.min(level_m)))
-                };
-                let rising = self
-                    .still_level_m
-                    .is_some_and(|l| level_m > l + LEVEL_RISE_AT_REST_M);
+            Event::Level { level_m } => {
                 if level_m < self.cfg.level_low_low_m && matches!(self.phase, Phase::Return { .. })
                 {
                     self.trip(
@@ -991,84 +1116,147 @@ impl Station {
                             self.cfg.level_low_low_m * 1e3
                         ),
                     );
-                    return;
+                    return true;
                 }
-                if level_m > self.cfg.level_high_high_m && (filling || rising) {
-                    self.trip(
-                        now,
-                        Interlock::OverfillLevel { level_m },
-                        format!(
-                            "level 14 reads {:.1} mm, high-high {:.1} mm",
-                            level_m * 1e3,
-                            self.cfg.level_high_high_m * 1e3
-                        ),
-                    );
-                    return;
+                let filling = matches!(self.phase, Phase::Fill(_));
+                let rising = self
+                    .still_level_m
+                    .is_some_and(|l| level_m > l + LEVEL_RISE_AT_REST_M);
+                if level_m <= self.cfg.level_high_high_m || !(filling || rising) {
+                    return false;
                 }
-                match &mut self.phase {
-                    Phase::Rest(r) => {
-                        r.level.push(t, level_m);
-                        self.try_finish_rest(now);
-                    }
-                    Phase::Weigh(w) => {
-                        w.level.push(t, level_m);
-                        if w.mass_settled {
-                            w.level_trend.push(t, level_m);
-                        }
-                    }
-                    _ => {}
-                }
+                self.trip(
+                    now,
+                    Interlock::OverfillLevel { level_m },
+                    format!(
+                        "level 14 reads {:.1} mm, high-high {:.1} mm",
+                        level_m * 1e3,
+                        self.cfg.level_high_high_m * 1e3
+                    ),
+                );
+                true
             }
-            (Component::StrainGauge19, Reading::Mass { mass_kg, .. }) => match &mut self.phase {
-                Phase::Rest(r) => {
-                    r.mass.push(t, mass_kg);
-                    self.try_finish_rest(now);
+            Event::Mass => {
+                let Phase::Weigh(w) = &self.phase else {
+                    return false;
+                };
+                let Some((_, slope, se, span)) = w.mass_trend.trend() else {
+                    return false;
+                };
+                if !(span > 0.9 * LEAK_WINDOW_S
+                    && slope < -LEAK_RATE_KG_S
+                    && slope < -4.0 * se
+                    && self.actuators.settled())
+                {
+                    return false;
                 }
-                Phase::Weigh(w) => {
-                    w.mass.push(t, mass_kg);
-                    w.mass_trend.push(t, mass_kg);
-                    if let Some((_, slope, se, span)) = w.mass_trend.trend() {
-                        if span > 0.9 * LEAK_WINDOW_S
-                            && slope < -LEAK_RATE_KG_S
-                            && slope < -4.0 * se
-                            && self.actuators.settled()
-                        {
-                            self.trip(
-                                now,
-                                Interlock::TankLeak {
-                                    mass_rate_kg_s: slope,
-                                },
-                                format!(
-                                    "strain gauge 19: the tank loses {:.1} g/s with every valve shut",
-                                    -slope * 1e3
-                                ),
-                            );
-                            return;
-                        }
-                    }
-                    self.try_finish_weigh(now);
-                }
-                _ => {}
-            },
-            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet, .. }) => {
-                self.latest.ls17_wet = Some(wet);
-                if wet && matches!(self.phase, Phase::Fill(_)) {
-                    self.end_fill(now);
-                }
+                self.trip(
+                    now,
+                    Interlock::TankLeak {
+                        mass_rate_kg_s: slope,
+                    },
+                    format!(
+                        "strain gauge 19: the tank loses {:.1} g/s with every valve shut",
+                        -slope * 1e3
+                    ),
+                );
+                true
             }
-            (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => {
-                if let Phase::Return { drain } = self.phase {
-                    self.drained = drain;
-                    self.transition(now, Phase::Vent, Pattern::SAFE);
-                }
-            }
-            _ => {}
+            Event::Full | Event::Empty | Event::Other => false,
         }
     }
 
-    fn transition(&mut self, now: Duration, next: Phase, pattern: Pattern) {
+    /// Rest: the zeroes settle; when they have, a fill (or a drain).
+    fn rest(&mut self, now: Duration, r: Box<Rest>, event: Event) -> Next {
+        match event {
+            Event::Level { .. } | Event::Mass => self.finish_rest(now, r),
+            _ => Next::Stay(Phase::Rest(r)),
+        }
+    }
+
+    /// Fill: the gel tests, then the steps of control valve 7, until level
+    /// sensor 17 says the tank is full.
+    fn fill(&mut self, now: Duration, mut f: Box<Fill>, event: Event) -> Next {
+        let t = secs(now);
+        match event {
+            Event::Full => return Next::Go(self.weigh_phase(f)),
+            Event::Tube { dp_pa, .. } if f.gel.active() => {
+                let dp = dp_pa - f.baseline.dp_zero_pa.0;
+                self.gel_input(now, &mut f, gel::GelInput::Dp(t, dp));
+            }
+            Event::Flow { flow_m3_s } if f.gel.active() => {
+                let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
+                self.gel_input(now, &mut f, gel::GelInput::Flow(t, q));
+            }
+            Event::Tube { .. } | Event::Flow { .. } if !f.finishing => {
+                self.evaluate_step(now, &mut f);
+            }
+            _ => {}
+        }
+        Next::Stay(Phase::Fill(f))
+    }
+
+    /// Weigh: strain gauge 19 settles; then the record, and the pressurise.
+    fn weigh(&mut self, now: Duration, w: Box<Weigh>, event: Event) -> Next {
+        match event {
+            Event::Mass => self.finish_weigh(now, w),
+            _ => Next::Stay(Phase::Weigh(w)),
+        }
+    }
+
+    /// Pressurise: until gauge 20 exceeds the line (gauge 5) by the margin.
+    fn pressurise(&mut self, drain: bool, event: Event) -> Next {
+        // Without a line reading the return would be a guess: wait.
+        if let (Event::Tank { pressure_pa }, Some(line_pa)) = (event, self.latest.p5_pa) {
+            if pressure_pa >= line_pa + self.cfg.return_margin_pa {
+                return Next::Go(Phase::Return { drain });
+            }
+        }
+        Next::Stay(Phase::Pressurise { drain })
+    }
+
+    /// Return: valve 21 open until level sensor 18 goes dry.
+    fn return_to_line(&mut self, drain: bool, event: Event) -> Next {
+        match event {
+            Event::Empty => {
+                self.drained = drain;
+                Next::Go(Phase::Vent)
+            }
+            _ => Next::Stay(Phase::Return { drain }),
+        }
+    }
+
+    /// Vent: until gauge 20 reads atmospheric; then a rest, or idle if a
+    /// stop was asked for.
+    fn vent(&mut self, event: Event) -> Next {
+        match event {
+            Event::Tank { pressure_pa } if pressure_pa < self.cfg.vent_atmospheric_pa => {
+                if self.stop_requested {
+                    self.stop_requested = false;
+                    Next::Go(Phase::Idle { start_at: None })
+                } else {
+                    Next::Go(self.rest_phase())
+                }
+            }
+            _ => Next::Stay(Phase::Vent),
+        }
+    }
+
+    /// Put a handler's decision into effect; `from` is the phase it handled.
+    fn advance(&mut self, now: Duration, from: PhaseName, next: Next) {
+        match next {
+            Next::Stay(phase) => self.phase = phase,
+            Next::Go(phase) => self.set_phase(now, from, phase),
+            Next::Trip(phase, interlock, message) => {
+                self.phase = phase;
+                self.trip(now, interlock, message);
+            }
+        }
+    }
+
+    fn transition(&mut self, now: Duration, next: Phase) {
         let from = self.phase.name();
-        self.set_phase(now, from, next, pattern);
+        self.set_phase(now, from, next);
     }
 
     /// The held record goes out flagged [`Flag::DensityUnconfirmed`]: no
@@ -1080,41 +1268,66 @@ impl Station {
         }
     }
 
-    fn set_phase(&mut self, now: Duration, from: PhaseName, next: Phase, pattern: Pattern) {
+    /// Enter `next` at `now` (from `from`): its valves, control valve 7
+    /// closed outside the fill, the phase change; a fill then sets its
+    /// first setpoint.
+    fn set_phase(&mut self, now: Duration, from: PhaseName, next: Phase) {
         if matches!(next, Phase::Idle { .. } | Phase::Faulted) {
             self.flush_unconfirmed();
         }
         self.phase = next;
         self.phase_since = now;
         let mut msgs = Vec::new();
-        self.actuators.apply(now, pattern, &mut msgs);
-        if pattern != Pattern::FILL {
-            self.actuators.set_cv7(0.0, &mut msgs);
-        }
+        self.actuators.apply(now, self.phase.valves(), &mut msgs);
+        let first_pa = match &self.phase {
+            // Invariant: a plan has at least one step (validated config,
+            // and `step_plan::next_plan` never returns an empty one).
+            Phase::Fill(f) => Some(f.gel.cv7_pa().unwrap_or(f.plan[0])),
+            _ => {
+                self.actuators.set_cv7(0.0, &mut msgs);
+                None
+            }
+        };
         self.send(msgs);
         let to = self.phase.name();
         self.link.phase_change(now, from, to, self.cycle);
+        if let Some(p) = first_pa {
+            self.set_cv7(p);
+        }
+    }
+
+    /// Control valve 7's setpoint (a frame if it changed).
+    fn set_cv7(&mut self, pressure_pa: f64) {
+        let mut msgs = Vec::new();
+        self.actuators.set_cv7(pressure_pa, &mut msgs);
+        self.send(msgs);
     }
 
     fn enter_rest(&mut self, now: Duration) {
+        let rest = self.rest_phase();
+        self.transition(now, rest);
+    }
+
+    /// A new rest, its windows empty.
+    fn rest_phase(&mut self) -> Phase {
         // A rest starts the watch for mud coming in afresh (after an
         // operator start the level may have jumped while faulted).
         self.still_level_m = None;
         let w = self.cfg.steady_window_s;
-        let rest = Rest {
+        Phase::Rest(Box::new(Rest {
             mass: SteadyWindow::new(w),
             level: SteadyWindow::new(w),
             dp_zero: SteadyWindow::new(w),
             flow_zero: SteadyWindow::new(w),
             tank_pa: SteadyWindow::new(w),
-        };
-        self.transition(now, Phase::Rest(Box::new(rest)), Pattern::SAFE);
+        }))
     }
 
-    fn try_finish_rest(&mut self, now: Duration) {
-        let Phase::Rest(r) = &self.phase else { return };
+    /// The rest is over once its zeroes are steady: the baseline, the last
+    /// cycle's record confirmed, and the fill (or a drain of a full tank).
+    fn finish_rest(&mut self, now: Duration, r: Box<Rest>) -> Next {
         if secs(now - self.phase_since) < self.cfg.rest_min_s || !self.actuators.settled() {
-            return;
+            return Next::Stay(Phase::Rest(r));
         }
         let rel = self.cfg.weigh_rel_tol;
         // Zeroes count only once the vent's tail has died away (gauge 20 flat).
@@ -1124,7 +1337,7 @@ impl Station {
             && r.dp_zero.is_steady(0.0, STEADY_ABS_DP_PA)
             && r.flow_zero.is_steady(0.0, STEADY_ABS_FLOW_M3_S))
         {
-            return;
+            return Next::Stay(Phase::Rest(r));
         }
         let [m, l, z, q] =
             [&r.mass, &r.level, &r.dp_zero, &r.flow_zero].map(|w| window_stats(w, f64::MIN));
@@ -1136,23 +1349,17 @@ impl Station {
                 // Drained and still full: a level instrument is lying (LS17
                 // stuck wet, LT14 stuck high). Draining again would loop.
                 let level_m = l.mean();
-                self.trip(
-                    now,
-                    Interlock::FullAfterDrain {
-                        level_m,
-                        ls17_wet: self.latest.ls17_wet == Some(true),
-                    },
-                    format!(
-                        "tank still full after a drain: level 14 reads {:.1} mm, level sensor 17 {}",
-                        level_m * 1e3,
-                        if self.latest.ls17_wet == Some(true) { "wet" } else { "dry" }
-                    ),
+                let ls17_wet = self.latest.ls17_wet == Some(true);
+                let message = format!(
+                    "tank still full after a drain: level 14 reads {:.1} mm, level sensor 17 {}",
+                    level_m * 1e3,
+                    if ls17_wet { "wet" } else { "dry" }
                 );
-                return;
+                let interlock = Interlock::FullAfterDrain { level_m, ls17_wet };
+                return Next::Trip(Phase::Rest(r), interlock, message);
             }
             tracing::info!(station = %self.cfg.name, level_m = l.mean(), "tank full at rest: drain first");
-            self.transition(now, Phase::Pressurise { drain: true }, Pattern::PRESSURISE);
-            return;
+            return Next::Go(Phase::Pressurise { drain: true });
         }
         let baseline = Baseline {
             mass_kg: (m.mean(), m.std_of_mean()),
@@ -1179,13 +1386,17 @@ impl Station {
             }
             self.link.push(Output::Record(record));
         }
-        let flags = Vec::new();
         self.last_rest = Some((m.mean(), l.mean()));
         self.drained = false;
         self.cycle += 1;
         self.lost_at_fill_start = self.link.lost_frames;
+        Next::Go(Phase::Fill(Box::new(self.fill_phase(now, baseline))))
+    }
+
+    /// A new fill from `baseline`, with the gel tests that are due.
+    fn fill_phase(&mut self, now: Duration, baseline: Baseline) -> Fill {
         let w = self.cfg.steady_window_s;
-        let fill = Fill {
+        let mut fill = Fill {
             baseline,
             started: now,
             step: 0,
@@ -1195,7 +1406,7 @@ impl Station {
             steady: None,
             steps: Vec::new(),
             finishing: false,
-            flags,
+            flags: Vec::new(),
             volume: FlowVolume::default(),
             gas: Stats::default(),
             plan: self.plan.clone(),
@@ -1207,7 +1418,6 @@ impl Station {
             gel: gel::GelRun::default(),
             timeout_s: self.cfg.fill_timeout_s,
         };
-        let mut fill = fill;
         // A survey (the first cycle of an adaptive plan) learns the mud: its
         // top step may not move it (a heavy mud flows at none of the
         // configured steps), so it would not shear. The gels wait for a
@@ -1236,21 +1446,13 @@ impl Station {
             );
             fill.gel = gel::GelRun::new(tests, setup, now);
         }
-        // Invariant: a plan has at least one step (validated config, and
-        // `step_plan::next_plan` never returns an empty one).
-        let first_pa = fill.gel.cv7_pa().unwrap_or(fill.plan[0]);
-        self.transition(now, Phase::Fill(Box::new(fill)), Pattern::FILL);
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(first_pa, &mut msgs);
-        self.send(msgs);
+        fill
     }
 
-    fn evaluate_step(&mut self, now: Duration) {
+    /// The step is measured once Δp and flow have been steady for
+    /// `step_steady_s`.
+    fn evaluate_step(&mut self, now: Duration, f: &mut Fill) {
         let rel = self.cfg.steady_rel_tol;
-        let step_steady_s = self.cfg.step_steady_s;
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         let steady =
             f.dp.is_steady(rel, STEADY_ABS_DP_PA) && f.flow.is_steady(rel, STEADY_ABS_FLOW_M3_S);
         if !steady {
@@ -1269,20 +1471,17 @@ impl Station {
             });
         }
         let Some(s) = &f.steady else { return };
-        if secs(now) - s.from_s >= step_steady_s {
-            self.next_step(now, true);
+        if secs(now) - s.from_s >= self.cfg.step_steady_s {
+            self.next_step(now, f, true);
         }
     }
 
     /// Close the current step (measured or timed out) and move to the next.
-    fn next_step(&mut self, now: Duration, measured: bool) {
+    fn next_step(&mut self, now: Duration, f: &mut Fill, measured: bool) {
         let (q_step, p_step) = rounding_steps(
             self.cfg.flow_resolution_m3_s,
             self.cfg.pressure_resolution_pa,
         );
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         let setpoint_pa = f.plan[f.step];
         if measured {
             if let Some(s) = f.steady.take() {
@@ -1321,62 +1520,49 @@ impl Station {
             };
             f.finish_pa
         };
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(next, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(next);
     }
 
     /// The mud hardly flows at the finish setpoint: double it, up to the
     /// plan's ceiling.
-    fn raise_finish(&mut self, now: Duration) {
+    fn raise_finish(&mut self, now: Duration, f: &mut Fill) {
         let ceiling = PLAN_LINE_SHARE * self.cfg.line_pressure_max_pa;
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         f.finish_pa = (2.0 * f.finish_pa).min(ceiling);
         f.step_since = now;
         let next = f.finish_pa;
         tracing::info!(station = %self.cfg.name, finish_pa = next, "no flow at the finish: raised");
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(next, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(next);
     }
 
-    fn end_fill(&mut self, now: Duration) {
-        let from = self.phase.name();
-        let Phase::Fill(mut fill) = std::mem::replace(&mut self.phase, Phase::Faulted) else {
-            return;
-        };
+    /// The weigh after `fill` (level sensor 17 ended it).
+    fn weigh_phase(&mut self, mut fill: Box<Fill>) -> Phase {
         if !fill.finishing {
             fill.flags.push(Flag::FillEndedEarly);
         }
         let w = self.cfg.steady_window_s;
-        let weigh = Weigh {
+        Phase::Weigh(Box::new(Weigh {
             fill,
             mass: SteadyWindow::new(w),
             level: SteadyWindow::new(w),
             level_trend: SteadyWindow::new(self.cfg.gas_check_s),
             mass_trend: SteadyWindow::new(LEAK_WINDOW_S),
             mass_settled: false,
-        };
-        self.set_phase(now, from, Phase::Weigh(Box::new(weigh)), Pattern::SAFE);
+        }))
     }
 
-    fn try_finish_weigh(&mut self, now: Duration) {
+    /// The weigh is over once the mass and the level are steady (and the
+    /// level watched long enough for gas): the record, and the pressurise.
+    fn finish_weigh(&mut self, now: Duration, mut w: Box<Weigh>) -> Next {
         let rel = self.cfg.weigh_rel_tol;
-        let Phase::Weigh(w) = &mut self.phase else {
-            return;
-        };
         if !self.actuators.settled() || !w.mass.is_steady(rel, STEADY_ABS_MASS_KG) {
-            return;
+            return Next::Stay(Phase::Weigh(w));
         }
         w.mass_settled = true;
         let watched_s = w.level_trend.trend().map_or(0.0, |t| t.3);
         if !w.level.is_steady(rel, STEADY_ABS_LEVEL_M) || watched_s < 0.9 * self.cfg.gas_check_s {
-            return;
+            return Next::Stay(Phase::Weigh(w));
         }
-        let Phase::Weigh(w) = &self.phase else { return };
-        let mut record = self.build_record(now, w);
+        let mut record = self.build_record(now, &w);
         if record.density_kg_m3.is_some() {
             self.last_density_kg_m3 = record.density_kg_m3;
         }
@@ -1397,8 +1583,7 @@ impl Station {
             }
         }
         if self.cfg.step_plan == StepPlanMode::Adaptive {
-            let ran = w.fill.plan.clone();
-            self.adapt_plan(&record, &ran);
+            self.adapt_plan(&record, &w.fill.plan);
         }
         if self.calibrating {
             self.calibration_cycle_done(&mut record);
@@ -1412,7 +1597,7 @@ impl Station {
         } else {
             self.link.push(Output::Record(Box::new(record)));
         }
-        self.transition(now, Phase::Pressurise { drain: false }, Pattern::PRESSURISE);
+        Next::Go(Phase::Pressurise { drain: false })
     }
 
     fn build_record(&self, now: Duration, w: &Weigh) -> CycleRecord {
@@ -1661,10 +1846,7 @@ impl Station {
 
     /// Feed the fill's running gel test; when one finishes, note it in the
     /// schedule, and when the last finishes, start the fill's steps.
-    fn gel_input(&mut self, now: Duration, input: gel::GelInput) {
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
+    fn gel_input(&mut self, now: Duration, f: &mut Fill, input: gel::GelInput) {
         if let Some((kind, result)) = f.gel.handle(now, input) {
             tracing::info!(station = %self.cfg.name, ?kind, ?result, "gel test");
             if result != gel::GelResult::NoStop {
@@ -1682,9 +1864,7 @@ impl Station {
                 f.plan[0]
             }
         };
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(setpoint_pa, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(setpoint_pa);
     }
 
     /// Place the next cycle's steps from what this record learned.
@@ -1773,7 +1953,7 @@ impl Machine for Station {
     fn to_safe(&mut self, now: Duration) {
         self.stop_requested = false;
         if !matches!(self.phase, Phase::Faulted) {
-            self.transition(now, Phase::Faulted, Pattern::SAFE);
+            self.transition(now, Phase::Faulted);
         }
     }
 
@@ -1790,7 +1970,7 @@ impl Machine for Station {
 
     fn unlatch(&mut self, now: Duration, start_at: Option<Duration>) {
         self.stop_requested = false;
-        self.transition(now, Phase::Idle { start_at }, Pattern::SAFE);
+        self.transition(now, Phase::Idle { start_at });
     }
 
     fn bus_resume_s(&self) -> f64 {
