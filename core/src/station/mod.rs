@@ -42,94 +42,42 @@
 //! reporting its commanded state within its travel allowance, a required
 //! instrument silent (data or heartbeat), a required instrument reporting a
 //! sensor fault, and a phase exceeding its timeout. Each sends the safe state
-//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`FaultRecord`]; the
-//! station stays Faulted until the operator starts it again, except after a
+//! (6, 10, 13, 21 closed, 12 off, 16 open) and emits a [`crate::record::FaultRecord`];
+//! the station stays Faulted until the operator starts it again, except after a
 //! transient fault (an instrument silent, then heard again), which re-arms on
 //! its own after `rearm_after_s` of health, at most `rearm_max_per_hour`
-//! times an hour (module `rearm`), and the bus loss, which resumes when the
-//! bus is back.
+//! times an hour (module `shared::rearm`), and the bus loss, which resumes
+//! when the bus is back.
+//!
+//! # How a reading goes through
+//!
+//! What both station kinds do alike (the slot, the watches, the latch, the
+//! trip, the bus's loss and return) is module [`crate::shared`]'s. A
+//! reading that is news goes through three steps here, each once:
+//! bookkeeping (`book`: the last values, the actuators' reports, the
+//! phase's windows), the interlocks (`interlocks`), and the phase's own
+//! handler (`rest`, `fill`, `weigh`, `pressurise`, `return_to_line`,
+//! `vent`), which takes the phase's data and returns the next phase
+//! (`Next`: stay, go on, or trip). A phase knows its valves
+//! (`Phase::valves`) and its time limit (`Phase::limit_s`), so a
+//! transition names only the phase it goes to.
 
 mod actuators;
-mod bus;
 mod gel;
-mod rearm;
-mod watch;
 
+pub use crate::shared::{OperatorCommand, Output, StationCore, REARM_AFTER_MAX_S};
 pub use actuators::{Pattern, Report, SWITCHED};
 
 use crate::config::{ConfigError, StationConfig};
-use crate::record::{
-    CycleRecord, FaultRecord, Flag, Interlock, PhaseChange, PhaseName, StepRecord,
-};
+use crate::record::{CycleRecord, Flag, Interlock, PhaseName, StepRecord};
 use crate::rheology::{self, DensityInputs, FlowCurveSetup, StepMeans, TubeGeometry};
+use crate::shared::{rounding_steps, Latch, Link, Machine, Nodes, RearmPolicy};
 use crate::steady::{Stats, SteadyWindow};
 use crate::step_plan::{self, Learned, PlanLimits, StepPlanMode, StepSource};
 use crate::temperature::{TemperatureSpan, TemperatureTrend, ThermalHistory};
 use actuators::Actuators;
-pub(crate) use bus::BusLink;
-use protocol::{CanFrame, Component, Message, NmtCommand, NmtState, Node, Reading, StationSlot};
-pub(crate) use rearm::{Rearm, RearmPolicy};
-use std::collections::VecDeque;
+use protocol::{CanFrame, Component, Message, Reading, StationSlot};
 use std::time::Duration;
-pub(crate) use watch::{Arrival, Watch};
-
-/// The longest `rearm_after_s` a config may give (a day).
-pub const REARM_AFTER_MAX_S: f64 = crate::config::DURATION_MAX_S;
-
-impl RearmPolicy {
-    /// The policy of `rearm_after_s` and `rearm_max_per_hour` (validated:
-    /// 0 to [`REARM_AFTER_MAX_S`]; anything else never re-arms).
-    pub(crate) fn from_config(rearm_after_s: f64, max_per_hour: u32) -> Self {
-        match Duration::try_from_secs_f64(rearm_after_s) {
-            Ok(after) if rearm_after_s <= REARM_AFTER_MAX_S => RearmPolicy {
-                after,
-                max_per_hour,
-            },
-            _ => RearmPolicy {
-                after: Duration::ZERO,
-                max_per_hour: 0,
-            },
-        }
-    }
-}
-
-/// Operator commands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum OperatorCommand {
-    /// Start cycling (after the configured start delay); also clears a latched fault.
-    Start,
-    /// Finish the cycle in progress (return and vent), then go idle.
-    Stop,
-    /// Go to the safe state now.
-    Abort,
-}
-
-/// What the station wants done.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Output {
-    /// Put this frame on the bus.
-    Transmit(CanFrame),
-    /// A finished cycle's measurement.
-    Record(Box<CycleRecord>),
-    /// A finished helical-station interval.
-    Interval(Box<crate::record::IntervalRecord>),
-    /// An interlock tripped.
-    Fault(FaultRecord),
-    /// The phase changed.
-    Phase(PhaseChange),
-}
-
-/// Encode commands into `Transmit` outputs. Commands are built from validated
-/// configuration; a value the wire cannot carry is logged and dropped, never
-/// sent wrong.
-pub(crate) fn transmit(out: &mut VecDeque<Output>, station: &str, msgs: Vec<Message>) {
-    for m in msgs {
-        match m.encode() {
-            Ok(f) => out.push_back(Output::Transmit(f)),
-            Err(e) => tracing::error!(%station, error = %e, "command not encodable"),
-        }
-    }
-}
 
 /// Instruments the cycle cannot run without.
 const REQUIRED: [Component; 16] = [
@@ -164,21 +112,6 @@ const PLAN_FLOW_MIN_M3_S: f64 = 1e-6;
 const PLAN_LINE_SHARE: f64 = 0.8;
 /// Share of the laminar Reynolds limit an adapted plan's top step may reach.
 const PLAN_REYNOLDS_SHARE: f64 = 0.75;
-/// One count of a flow meter's reading on the wire (the `Flow` layout).
-const FLOW_RESOLUTION_M3_S: f64 = protocol::signal::FLOW.signals[0].factor;
-/// One count of a gauge's reading on the wire (the `Pressure` layout).
-const PRESSURE_RESOLUTION_PA: f64 = protocol::signal::PRESSURE.signals[0].factor;
-
-/// The rounding a mean's standard error keeps, flow (m³/s) and pressure
-/// (Pa): the coarser of the transmitters' configured resolution and the
-/// wire's count. Both station kinds use it.
-pub(crate) fn rounding_steps(flow_resolution_m3_s: f64, pressure_resolution_pa: f64) -> (f64, f64) {
-    (
-        flow_resolution_m3_s.max(FLOW_RESOLUTION_M3_S),
-        pressure_resolution_pa.max(PRESSURE_RESOLUTION_PA),
-    )
-}
-
 /// Absolute steadiness tolerances: Δp (Pa), flow (m³/s), mass (kg), level (m).
 const STEADY_ABS_DP_PA: f64 = 1.0;
 const STEADY_ABS_FLOW_M3_S: f64 = 2e-9;
@@ -348,6 +281,74 @@ impl Phase {
             Phase::Vent => PhaseName::Vent,
         }
     }
+
+    /// The switched actuators' pattern in this phase (Fig. 2.1): the fill
+    /// opens 6 and 10, the pressurise (of a cycle or a drain) closes 16 and
+    /// opens 13 with the compressor on, the return opens 21 as well; every
+    /// other phase is the safe state.
+    fn valves(&self) -> Pattern {
+        match self {
+            Phase::Fill(_) => Pattern::FILL,
+            Phase::Pressurise { .. } => Pattern::PRESSURISE,
+            Phase::Return { .. } => Pattern::RETURN,
+            Phase::Idle { .. }
+            | Phase::Faulted
+            | Phase::Rest(_)
+            | Phase::Weigh(_)
+            | Phase::Vent => Pattern::SAFE,
+        }
+    }
+
+    /// How long the phase may last (s) and the phase its timeout names (a
+    /// drain's pressurise and return are timed as the cycle's); none for
+    /// idle and faulted.
+    fn limit_s(&self, cfg: &StationConfig) -> Option<(PhaseName, f64)> {
+        match self {
+            Phase::Idle { .. } | Phase::Faulted => None,
+            Phase::Rest(_) => Some((PhaseName::Rest, cfg.rest_timeout_s)),
+            Phase::Fill(f) => Some((PhaseName::Fill, f.timeout_s)),
+            Phase::Weigh(_) => Some((PhaseName::Weigh, cfg.weigh_timeout_s)),
+            Phase::Pressurise { .. } => Some((PhaseName::Pressurise, cfg.pressurise_timeout_s)),
+            Phase::Return { .. } => Some((PhaseName::Return, cfg.return_timeout_s)),
+            Phase::Vent => Some((PhaseName::Vent, cfg.vent_timeout_s)),
+        }
+    }
+}
+
+/// A reading as the phases see it, once it is booked.
+#[derive(Debug, Clone, Copy)]
+enum Event {
+    /// A valve reported its position.
+    Valve,
+    /// Gauge 5, the line.
+    Line,
+    /// Gauge 8, and the tube's Δp (less gauge 11 if it is used; not zeroed).
+    Tube { pressure_pa: f64, dp_pa: f64 },
+    /// Flow meter 9 (not zeroed).
+    Flow { flow_m3_s: f64 },
+    /// Gauge 20, the tank.
+    Tank { pressure_pa: f64 },
+    /// Level transmitter 14.
+    Level { level_m: f64 },
+    /// Strain gauge 19.
+    Mass,
+    /// Level sensor 17 went or stayed wet: the tank is full.
+    Full,
+    /// Level sensor 18 reads dry: the tank is empty.
+    Empty,
+    /// Anything else the phases ignore (gas meter 3, TT26, gauge 11, ...).
+    Other,
+}
+
+/// What a phase handler decided.
+#[derive(Debug)]
+enum Next {
+    /// Stay in this phase, its data updated.
+    Stay(Phase),
+    /// Move on to this phase (a phase change; its valves are commanded).
+    Go(Phase),
+    /// Back in this phase, an interlock trips.
+    Trip(Phase, Interlock, String),
 }
 
 /// How far level 14 may rise with the inlet closed before a level above
@@ -364,18 +365,14 @@ pub struct Station {
     calibrating: bool,
     /// The calibration in progress, which its cycles' records feed.
     calibration_run: Option<crate::calibration::CalibrationRun>,
-    slot: StationSlot,
+    /// Slot, nodes, liveness, bus, latch and outputs (module
+    /// [`crate::shared`]).
+    link: Link,
     phase: Phase,
     phase_since: Duration,
     cycle: u64,
-    watches: [Watch; REQUIRED.len()],
     latest: Latest,
     actuators: Actuators,
-    raised: Vec<String>,
-    /// Whether the latch may re-arm itself (transient faults only).
-    rearm: Rearm,
-    /// The re-arm the next phase change carries.
-    rearmed: Option<crate::record::Rearmed>,
     stop_requested: bool,
     /// Mass and level at the last rest, for the tare check.
     last_rest: Option<(f64, f64)>,
@@ -384,9 +381,6 @@ pub struct Station {
     /// The last cycle's record, held until strain gauge 19's zero is
     /// confirmed at the next rest (its density depends on that zero).
     unconfirmed: Option<Box<CycleRecord>>,
-    lost_frames: u64,
-    /// Measurements dropped as duplicates or overtaken (not news).
-    repeated_frames: u64,
     lost_at_fill_start: u64,
     /// The lowest level 14 has read since the inlet last closed (`None`
     /// while filling): a level above high-high is an overfill while filling,
@@ -404,8 +398,6 @@ pub struct Station {
     thermal: ThermalHistory,
     /// When the gels were last taken (module `gel`).
     gel_schedule: gel::GelSchedule,
-    bus: BusLink,
-    out: VecDeque<Output>,
 }
 
 fn secs(d: Duration) -> f64 {
@@ -442,6 +434,30 @@ fn withdraw_density(record: &mut CycleRecord, why: Flag) {
     }
 }
 
+/// Whether a reading flags itself bad (the instruments whose sensor fault
+/// trips a required one: gauges, flow meter, level, mass, level switches).
+fn reports_sensor_fault(reading: &Reading) -> bool {
+    matches!(
+        reading,
+        Reading::Pressure {
+            sensor_fault: true,
+            ..
+        } | Reading::Flow {
+            sensor_fault: true,
+            ..
+        } | Reading::Level {
+            sensor_fault: true,
+            ..
+        } | Reading::Mass {
+            sensor_fault: true,
+            ..
+        } | Reading::LevelSwitch {
+            sensor_fault: true,
+            ..
+        }
+    )
+}
+
 fn window_stats(w: &SteadyWindow, from_s: f64) -> Stats {
     let mut s = Stats::default();
     for &(t, v) in w.samples() {
@@ -458,7 +474,25 @@ impl Station {
     pub fn new(cfg: StationConfig, now: Duration) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let slot = cfg.station_slot()?;
-        let watch = Watch::new(now);
+        let use_gauge11 = cfg.use_gauge11;
+        let link = Link::new(
+            cfg.name.clone(),
+            slot,
+            Nodes {
+                all: &Component::MARSH,
+                required: &REQUIRED,
+                // Any node of the slot: a heartbeat not operational is
+                // answered with a start, a reading handled.
+                heard: |_| true,
+            },
+            |c| c != Component::Gauge11 || use_gauge11,
+            (cfg.data_timeout_s, cfg.heartbeat_timeout_s),
+            Latch::new(RearmPolicy::from_config(
+                cfg.rearm_after_s,
+                cfg.rearm_max_per_hour,
+            )),
+            now,
+        );
         let actuators = Actuators::new(
             slot,
             now,
@@ -467,22 +501,16 @@ impl Station {
             cfg.gas_line_setpoint_pa,
         );
         let mut st = Station {
-            slot,
+            link,
             phase: Phase::Idle { start_at: None },
             phase_since: now,
             cycle: 0,
-            watches: [watch; REQUIRED.len()],
             latest: Latest::default(),
             actuators,
-            raised: Vec::new(),
-            rearm: Rearm::default(),
-            rearmed: None,
             stop_requested: false,
             last_rest: None,
             last_density_kg_m3: None,
             unconfirmed: None,
-            lost_frames: 0,
-            repeated_frames: 0,
             lost_at_fill_start: 0,
             plan: cfg.fill_steps_pa.clone(),
             plan_source: match cfg.step_plan {
@@ -493,8 +521,6 @@ impl Station {
             drained: false,
             thermal: ThermalHistory::default(),
             gel_schedule: gel::GelSchedule::default(),
-            bus: BusLink::default(),
-            out: VecDeque::new(),
             calibration: crate::calibration::CalibrationCite::nominal(&cfg),
             calibrating: false,
             calibration_run: None,
@@ -504,32 +530,13 @@ impl Station {
         Ok(st)
     }
 
-    /// NMT start to every node and every command again.
-    fn start_nodes(&mut self, now: Duration) {
-        let slot = self.slot;
-        let mut msgs: Vec<Message> = Component::MARSH
-            .iter()
-            .map(|&c| Message::Nmt {
-                command: NmtCommand::Start,
-                target_node: Node::new(slot, c).id(),
-            })
-            .collect();
-        self.actuators.all_commands(&mut msgs);
-        self.actuators.refresh_due(now, &mut Vec::new());
-        self.send(msgs);
-    }
-
     /// The bus went away (`state`: `down` or `bus_off`, from the transport):
     /// trip to the safe state, and judge no silent instrument or unconfirmed
     /// actuator until it is back. The safe commands are queued as always; the
     /// shell cannot deliver them, so the rig's nodes must fall back on their
     /// own (they do when the station's command refresh stops).
     pub fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
-            && !self.stop_requested;
-        if let Some((interlock, message)) = self.bus.lose(state, running) {
-            self.trip(now, interlock, message);
-        }
+        self.bus_lost(now, state);
     }
 
     /// The bus is back: restart every node, send every command again, count
@@ -537,25 +544,7 @@ impl Station {
     /// and the bus loss is its only latched fault, it starts again after
     /// `bus_resume_s` with a clean cycle; otherwise it stays as it is.
     pub fn handle_bus_restored(&mut self, now: Duration) {
-        let Some(resume) = self.bus.restore() else {
-            return;
-        };
-        for w in &mut self.watches {
-            *w = Watch::new(now);
-        }
-        self.actuators.restart_allowance(now);
-        self.start_nodes(now);
-        if resume && matches!(self.phase, Phase::Faulted) && BusLink::only_cause(&self.raised) {
-            self.raised.clear();
-            let start_at = now + crate::config::saturating_duration_s(self.cfg.bus_resume_s);
-            self.transition(
-                now,
-                Phase::Idle {
-                    start_at: Some(start_at),
-                },
-                Pattern::SAFE,
-            );
-        }
+        self.bus_restored(now);
     }
 
     /// The shell could not listen for `gap` up to `now` (its own loop
@@ -566,9 +555,7 @@ impl Station {
     /// still trips at once, and an instrument that stays silent trips its
     /// bound after listening resumed.
     pub fn handle_stall(&mut self, now: Duration, gap: Duration) {
-        for w in &mut self.watches {
-            w.excuse(gap, now);
-        }
+        self.link.excuse(gap, now);
         self.actuators.excuse(gap, now);
     }
 
@@ -579,7 +566,7 @@ impl Station {
 
     /// The bus slot this station owns.
     pub fn slot(&self) -> StationSlot {
-        self.slot
+        self.link.slot
     }
 
     /// The current phase.
@@ -657,47 +644,44 @@ impl Station {
     }
 
     pub fn lost_frames(&self) -> u64 {
-        self.lost_frames
+        self.link.lost_frames
     }
 
     /// Measurements dropped since start as duplicates or as older than one
     /// already used (frames out of order).
     pub fn repeated_frames(&self) -> u64 {
-        self.repeated_frames
+        self.link.repeated_frames
     }
 
     /// Next output, if any.
     pub fn poll_output(&mut self) -> Option<Output> {
-        self.out.pop_front()
+        self.link.poll_output()
     }
 
     fn send(&mut self, msgs: Vec<Message>) {
-        transmit(&mut self.out, &self.cfg.name, msgs);
+        self.link.send(msgs);
     }
 
     /// The earliest time [`Station::handle_timeout`] has work to do.
     pub fn poll_timeout(&self) -> Option<Duration> {
-        let bus_lost = self.bus.is_lost();
-        let mut t = if bus_lost {
+        let mut t = if self.link.bus.is_lost() {
             self.actuators.next_refresh()
         } else {
             self.actuators.deadline()
         };
-        let phase_timeout = |s: f64| self.phase_since + crate::config::saturating_duration_s(s);
+        if let Some((_, limit_s)) = self.phase.limit_s(&self.cfg) {
+            t = t.min(self.phase_since + crate::config::saturating_duration_s(limit_s));
+        }
         match &self.phase {
-            Phase::Idle { start_at } => {
-                if let Some(s) = start_at {
-                    t = t.min(*s);
-                }
-            }
+            Phase::Idle {
+                start_at: Some(start_at),
+            } => t = t.min(*start_at),
             Phase::Faulted => {
-                if let Some(d) = self.rearm.deadline(self.rearm_policy()) {
+                if let Some(d) = self.link.latch.deadline() {
                     t = t.min(d);
                 }
             }
-            Phase::Rest(_) => t = t.min(phase_timeout(self.cfg.rest_timeout_s)),
             Phase::Fill(f) => {
-                t = t.min(phase_timeout(f.timeout_s));
                 if let Some(d) = f.gel.deadline() {
                     t = t.min(d);
                 } else if !f.finishing || f.finish_stalled(&self.cfg) {
@@ -707,26 +691,12 @@ impl Station {
                     );
                 }
             }
-            Phase::Weigh(_) => t = t.min(phase_timeout(self.cfg.weigh_timeout_s)),
-            Phase::Pressurise { .. } => t = t.min(phase_timeout(self.cfg.pressurise_timeout_s)),
-            Phase::Return { .. } => t = t.min(phase_timeout(self.cfg.return_timeout_s)),
-            Phase::Vent => t = t.min(phase_timeout(self.cfg.vent_timeout_s)),
+            _ => {}
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for (i, w) in self.watches.iter().enumerate() {
-            if !self.required(REQUIRED[i]) || bus_lost {
-                continue;
-            }
-            if let Some(d) = w.deadline(data, hb) {
-                t = t.min(d);
-            }
+        if let Some(d) = self.link.watch_deadline() {
+            t = t.min(d);
         }
         Some(t)
-    }
-
-    fn required(&self, c: Component) -> bool {
-        c != Component::Gauge11 || self.cfg.use_gauge11
     }
 
     /// An operator command.
@@ -734,8 +704,7 @@ impl Station {
         match cmd {
             OperatorCommand::Start => match self.phase {
                 Phase::Idle { .. } | Phase::Faulted => {
-                    self.raised.clear();
-                    self.rearm.cleared();
+                    self.link.latch.clear();
                     self.stop_requested = false;
                     let start_at =
                         now + crate::config::saturating_duration_s(self.cfg.start_delay_s);
@@ -749,7 +718,6 @@ impl Station {
                             Phase::Idle {
                                 start_at: Some(start_at),
                             },
-                            Pattern::SAFE,
                         );
                     }
                 }
@@ -759,14 +727,14 @@ impl Station {
             },
             OperatorCommand::Stop => match self.phase {
                 Phase::Idle { .. } | Phase::Rest(_) => {
-                    self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE)
+                    self.transition(now, Phase::Idle { start_at: None })
                 }
                 Phase::Faulted => {}
                 _ => self.stop_requested = true,
             },
             OperatorCommand::Abort => {
                 if !matches!(self.phase, Phase::Faulted) {
-                    self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE);
+                    self.transition(now, Phase::Idle { start_at: None });
                 }
             }
         }
@@ -778,104 +746,63 @@ impl Station {
         let mut msgs = Vec::new();
         self.actuators.refresh_due(now, &mut msgs);
         self.send(msgs);
-        let bus_lost = self.bus.is_lost();
-        if !bus_lost {
+        if !self.link.bus.is_lost() {
             self.check_actuators(now);
         }
-        let data = crate::config::saturating_duration_s(self.cfg.data_timeout_s);
-        let hb = crate::config::saturating_duration_s(self.cfg.heartbeat_timeout_s);
-        for (i, &c) in REQUIRED.iter().enumerate() {
-            if !self.required(c) || bus_lost {
-                continue;
-            }
-            for (interlock, message) in self.watches[i].silences(c, now, data, hb) {
-                self.trip(now, interlock, message);
-            }
-        }
-        if matches!(self.phase, Phase::Faulted) && self.rearm.pending() {
-            self.poll_rearm(now);
-        }
+        self.trip_silences(now);
+        self.poll_rearm(now);
         let elapsed = secs(now.saturating_sub(self.phase_since));
-        let timeout = |name: PhaseName, limit: f64| (elapsed >= limit).then_some(name);
-        let timed_out = match &self.phase {
-            Phase::Idle { start_at: Some(s) } if now >= *s => {
-                self.enter_rest(now);
-                None
-            }
-            Phase::Rest(_) => timeout(PhaseName::Rest, self.cfg.rest_timeout_s),
-            Phase::Fill(f) => {
-                if elapsed >= f.timeout_s {
-                    let after_s = elapsed;
-                    self.trip(
-                        now,
-                        Interlock::OverfillTimeout { after_s },
-                        format!("fill ran {after_s:.0} s without level sensor 17"),
-                    );
-                    None
-                } else if let Some(d) = f.gel.deadline() {
-                    if now >= d {
-                        self.gel_input(now, gel::GelInput::Tick);
-                    }
-                    None
-                } else {
-                    let step_over = now
-                        >= f.step_since
-                            + crate::config::saturating_duration_s(self.cfg.step_timeout_s);
-                    if !f.finishing && step_over {
-                        self.next_step(now, false);
-                    } else if step_over && f.finish_stalled(&self.cfg) {
-                        self.raise_finish(now);
-                    }
-                    None
-                }
-            }
-            Phase::Weigh(_) => timeout(PhaseName::Weigh, self.cfg.weigh_timeout_s),
-            Phase::Pressurise { .. } => {
-                timeout(PhaseName::Pressurise, self.cfg.pressurise_timeout_s)
-            }
-            Phase::Return { .. } => timeout(PhaseName::Return, self.cfg.return_timeout_s),
-            Phase::Vent => timeout(PhaseName::Vent, self.cfg.vent_timeout_s),
-            _ => None,
-        };
-        if let Some(phase) = timed_out {
-            self.trip(
-                now,
-                Interlock::PhaseTimeout {
+        let from = self.phase.name();
+        let next = match std::mem::replace(&mut self.phase, Phase::Faulted) {
+            Phase::Idle {
+                start_at: Some(start_at),
+            } if now >= start_at => Next::Go(self.rest_phase()),
+            Phase::Fill(f) => self.fill_timers(now, f, elapsed),
+            phase => match phase.limit_s(&self.cfg) {
+                Some((name, limit_s)) if elapsed >= limit_s => Next::Trip(
                     phase,
-                    after_s: elapsed,
-                },
-                format!("{phase:?} exceeded its timeout after {elapsed:.0} s"),
-            );
-        }
+                    Interlock::PhaseTimeout {
+                        phase: name,
+                        after_s: elapsed,
+                    },
+                    format!("{name:?} exceeded its timeout after {elapsed:.0} s"),
+                ),
+                _ => Next::Stay(phase),
+            },
+        };
+        self.advance(now, from, next);
     }
 
-    fn rearm_policy(&self) -> RearmPolicy {
-        RearmPolicy::from_config(self.cfg.rearm_after_s, self.cfg.rearm_max_per_hour)
-    }
-
-    /// Latched on transient faults only: re-arm once every required
-    /// instrument has been heard for `rearm_after_s` (module `rearm`).
-    fn poll_rearm(&mut self, now: Duration) {
-        let healthy = !self.bus.is_lost()
-            && REQUIRED
-                .iter()
-                .zip(&self.watches)
-                .all(|(&c, w)| !self.required(c) || w.healthy());
-        let policy = self.rearm_policy();
-        if let Some((rearmed, resume)) = self.rearm.poll(now, healthy, policy) {
-            tracing::info!(station = %self.cfg.name, causes = ?rearmed.causes, "re-armed after transient faults");
-            self.raised.clear();
-            self.stop_requested = false;
-            self.rearmed = Some(rearmed);
-            let start_at = resume.then_some(now);
-            self.transition(now, Phase::Idle { start_at }, Pattern::SAFE);
+    /// The fill's timers: its timeout (an overfill: level sensor 17 never
+    /// came), the running gel test's, and the step's.
+    fn fill_timers(&mut self, now: Duration, mut f: Box<Fill>, elapsed_s: f64) -> Next {
+        if elapsed_s >= f.timeout_s {
+            let message = format!("fill ran {elapsed_s:.0} s without level sensor 17");
+            let interlock = Interlock::OverfillTimeout { after_s: elapsed_s };
+            return Next::Trip(Phase::Fill(f), interlock, message);
         }
+        if let Some(d) = f.gel.deadline() {
+            if now >= d {
+                self.gel_input(now, &mut f, gel::GelInput::Tick);
+            }
+        } else {
+            let step_over =
+                now >= f.step_since + crate::config::saturating_duration_s(self.cfg.step_timeout_s);
+            if !f.finishing && step_over {
+                self.next_step(now, &mut f, false);
+            } else if step_over && f.finish_stalled(&self.cfg) {
+                self.raise_finish(now, &mut f);
+            }
+        }
+        Next::Stay(Phase::Fill(f))
     }
 
     /// Trip on every actuator whose report has disagreed with its command for
-    /// longer than the travel allowance.
-    fn check_actuators(&mut self, now: Duration) {
-        for m in self.actuators.check(now) {
+    /// longer than the travel allowance. Whether one did.
+    fn check_actuators(&mut self, now: Duration) -> bool {
+        let mismatches = self.actuators.check(now);
+        let tripped = !mismatches.is_empty();
+        for m in mismatches {
             let msg = format!(
                 "{} commanded {} but reports {}",
                 m.component, m.commanded, m.reported
@@ -887,6 +814,7 @@ impl Station {
             };
             self.trip(now, interlock, msg);
         }
+        tripped
     }
 
     /// Decode and handle a raw frame; frames of other slots and foreign or
@@ -903,41 +831,8 @@ impl Station {
 
     /// A decoded message from the bus, received at `now`.
     pub fn handle_message(&mut self, now: Duration, msg: &Message) {
-        let Some(node) = msg.node() else { return };
-        if node.slot != self.slot {
-            return;
-        }
-        let idx = REQUIRED.iter().position(|&c| c == node.component);
-        match *msg {
-            Message::Heartbeat { state, .. } => {
-                if let Some(i) = idx {
-                    self.watches[i].heartbeat(now);
-                }
-                if state != NmtState::Operational {
-                    self.send(vec![Message::Nmt {
-                        command: NmtCommand::Start,
-                        target_node: node.id(),
-                    }]);
-                }
-            }
-            Message::Measurement { seq, reading, .. } => {
-                if let Some(i) = idx {
-                    match self.watches[i].data(now, seq) {
-                        watch::Arrival::Fresh { lost } => self.lost_frames += lost,
-                        watch::Arrival::Late => {
-                            self.lost_frames = self.lost_frames.saturating_sub(1);
-                            self.repeated_frames += 1;
-                            return;
-                        }
-                        watch::Arrival::Repeat => {
-                            self.repeated_frames += 1;
-                            return;
-                        }
-                    }
-                }
-                self.handle_reading(now, node.component, reading, idx.is_some());
-            }
-            _ => {}
+        if let Some((c, reading, required)) = self.link.arrival(now, msg) {
+            self.handle_reading(now, c, reading, required);
         }
     }
 
@@ -965,35 +860,44 @@ impl Station {
         true
     }
 
+    /// A reading from instrument `c` (`required`: one the cycle cannot run
+    /// without). Booked first, then checked against the interlocks, then
+    /// handed to the phase, whose handler takes the phase's data and
+    /// returns the next phase.
     fn handle_reading(&mut self, now: Duration, c: Component, reading: Reading, required: bool) {
-        let t = secs(now);
-        match reading {
-            Reading::Pressure {
-                sensor_fault: true, ..
-            }
-            | Reading::Flow {
-                sensor_fault: true, ..
-            }
-            | Reading::Level {
-                sensor_fault: true, ..
-            }
-            | Reading::Mass {
-                sensor_fault: true, ..
-            }
-            | Reading::LevelSwitch {
-                sensor_fault: true, ..
-            } if required => {
-                self.trip(
-                    now,
-                    Interlock::SensorFault {
-                        component: c.tag().into(),
-                    },
-                    format!("{c} reports a sensor fault"),
-                );
-                return;
-            }
-            _ => {}
+        if required && reports_sensor_fault(&reading) {
+            self.trip(
+                now,
+                Interlock::SensorFault {
+                    component: c.tag().into(),
+                },
+                format!("{c} reports a sensor fault"),
+            );
+            return;
         }
+        let event = self.book(now, c, reading);
+        if self.interlocks(now, event) {
+            return;
+        }
+        let from = self.phase.name();
+        let next = match std::mem::replace(&mut self.phase, Phase::Faulted) {
+            Phase::Rest(r) => self.rest(now, r, event),
+            Phase::Fill(f) => self.fill(now, f, event),
+            Phase::Weigh(w) => self.weigh(now, w, event),
+            Phase::Pressurise { drain } => self.pressurise(drain, event),
+            Phase::Return { drain } => self.return_to_line(drain, event),
+            Phase::Vent => self.vent(event),
+            idle_or_faulted => Next::Stay(idle_or_faulted),
+        };
+        self.advance(now, from, next);
+    }
+
+    /// Bookkeeping: the reading goes where it is kept (the last values, the
+    /// actuators' reports, the still level, the phase's windows), and what
+    /// the phases and the interlocks read of it comes back.
+    fn book(&mut self, now: Duration, c: Component, reading: Reading) -> Event {
+        let t = secs(now);
+        let rel = self.cfg.steady_rel_tol;
         match (c, reading) {
             (
                 Component::ValveEv6
@@ -1004,21 +908,23 @@ impl Station {
                 Reading::ValvePosition(p),
             ) => {
                 self.actuators.handle_report(now, c, Report::Valve(p));
-                self.check_actuators(now);
+                Event::Valve
             }
             (Component::Compressor12, Reading::Compressor { running, fault }) => {
                 self.actuators
                     .handle_report(now, c, Report::Compressor { running, fault });
+                Event::Other
             }
             (Component::Gauge5, Reading::Pressure { pressure_pa, .. }) => {
                 self.latest.p5_pa = Some(pressure_pa);
-                self.check_return_against_line(now);
+                Event::Line
             }
             (Component::GasMeter3, Reading::GasFlow { gas_flow_m3_s, .. }) => {
                 self.latest.gas_m3_s = Some(gas_flow_m3_s);
                 if let Phase::Fill(f) = &mut self.phase {
                     f.gas.push(gas_flow_m3_s);
                 }
+                Event::Other
             }
             (
                 Component::TemperatureTransmitter26,
@@ -1035,92 +941,44 @@ impl Station {
                         f.temperature_trend.push(t, temperature_c);
                     }
                 }
+                Event::Other
             }
             (Component::Gauge11, Reading::Pressure { pressure_pa, .. }) => {
-                self.latest.p11_pa = Some(pressure_pa)
+                self.latest.p11_pa = Some(pressure_pa);
+                Event::Other
             }
             (Component::Gauge8, Reading::Pressure { pressure_pa, .. }) => {
-                // While valve 6 connects the tube to the line, gauge 8 guards the
-                // line pressure; once 6 is shut the tube sees the tank and the
-                // tank's limit applies.
-                let limit = if self.actuators.is_closed(Component::ValveEv6) {
-                    self.cfg.tank_pressure_max_pa
-                } else {
-                    self.cfg.line_pressure_max_pa
-                };
-                if pressure_pa > limit {
-                    self.trip(
-                        now,
-                        Interlock::LineOverpressure { pressure_pa },
-                        format!(
-                            "gauge 8 reads {:.0} kPa, limit {:.0} kPa",
-                            pressure_pa / 1e3,
-                            limit / 1e3
-                        ),
-                    );
-                    return;
-                }
                 let p11 = if self.cfg.use_gauge11 {
                     self.latest.p11_pa.unwrap_or(0.0)
                 } else {
                     0.0
                 };
-                let dp = pressure_pa - p11;
-                let rel = self.cfg.steady_rel_tol;
+                let dp_pa = pressure_pa - p11;
                 match &mut self.phase {
-                    Phase::Rest(r) => r.dp_zero.push(t, dp),
-                    Phase::Fill(f) if f.gel.active() => {
-                        let dp = dp - f.baseline.dp_zero_pa.0;
-                        self.gel_input(now, gel::GelInput::Dp(t, dp));
-                    }
-                    Phase::Fill(f) if !f.finishing => {
-                        f.dp.push(t, dp - f.baseline.dp_zero_pa.0);
+                    Phase::Rest(r) => r.dp_zero.push(t, dp_pa),
+                    Phase::Fill(f) if !f.gel.active() && !f.finishing => {
+                        let dp = dp_pa - f.baseline.dp_zero_pa.0;
+                        f.dp.push(t, dp);
                         if let Some(s) = &mut f.steady {
-                            admit_steady(
-                                &mut s.dp,
-                                dp - f.baseline.dp_zero_pa.0,
-                                rel,
-                                STEADY_ABS_DP_PA,
-                            );
+                            admit_steady(&mut s.dp, dp, rel, STEADY_ABS_DP_PA);
                         }
-                        self.evaluate_step(now);
                     }
                     _ => {}
                 }
+                Event::Tube { pressure_pa, dp_pa }
             }
             (Component::FlowMeter9, Reading::Flow { flow_m3_s, .. }) => {
-                let rel = self.cfg.steady_rel_tol;
                 match &mut self.phase {
                     Phase::Rest(r) => r.flow_zero.push(t, flow_m3_s),
                     Phase::Fill(f) => {
                         let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
                         f.volume.push(t, q);
                         f.last_flow_m3_s = q;
-                        // The third barrier against an overfill, independent
-                        // of LS17 and LT14: the flow meter's volume alone may
-                        // not exceed the tank up to its high-high level.
-                        let limit_m3 = self.cfg.level_high_high_m * self.cfg.tank_area_m2;
-                        let volume_m3 = f.volume.volume_m3;
-                        if volume_m3 > limit_m3 {
-                            self.trip(
-                                now,
-                                Interlock::OverfillVolume { volume_m3 },
-                                format!(
-                                    "flow meter 9 counted {:.3} L into the tank, more than its {:.3} L up to high-high",
-                                    volume_m3 * 1e3,
-                                    limit_m3 * 1e3
-                                ),
-                            );
-                            return;
-                        }
-                        if f.gel.active() {
-                            self.gel_input(now, gel::GelInput::Flow(t, q));
-                        } else if !f.finishing {
+                        if !f.gel.active() && !f.finishing {
                             f.flow.push(t, q);
                             if let Some(s) = &mut f.steady {
                                 admit_steady(&mut s.flow, q, rel, STEADY_ABS_FLOW_M3_S);
                             }
-                            self.evaluate_step(now);
                         }
                     }
                     Phase::Weigh(w) => {
@@ -1129,8 +987,109 @@ impl Station {
                     }
                     _ => {}
                 }
+                Event::Flow { flow_m3_s }
             }
             (Component::Gauge20, Reading::Pressure { pressure_pa, .. }) => {
+                self.latest.p20_pa = Some(pressure_pa);
+                if let Phase::Rest(r) = &mut self.phase {
+                    r.tank_pa.push(t, pressure_pa);
+                }
+                Event::Tank { pressure_pa }
+            }
+            (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
+                self.still_level_m = match self.phase {
+                    Phase::Fill(_) => None,
+                    _ => Some(self.still_level_m.map_or(level_m, |l| l.min(level_m))),
+                };
+                match &mut self.phase {
+                    Phase::Rest(r) => r.level.push(t, level_m),
+                    Phase::Weigh(w) => {
+                        w.level.push(t, level_m);
+                        if w.mass_settled {
+                            w.level_trend.push(t, level_m);
+                        }
+                    }
+                    _ => {}
+                }
+                Event::Level { level_m }
+            }
+            (Component::StrainGauge19, Reading::Mass { mass_kg, .. }) => {
+                match &mut self.phase {
+                    Phase::Rest(r) => r.mass.push(t, mass_kg),
+                    Phase::Weigh(w) => {
+                        w.mass.push(t, mass_kg);
+                        w.mass_trend.push(t, mass_kg);
+                    }
+                    _ => {}
+                }
+                Event::Mass
+            }
+            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet, .. }) => {
+                self.latest.ls17_wet = Some(wet);
+                if wet {
+                    Event::Full
+                } else {
+                    Event::Other
+                }
+            }
+            (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => Event::Empty,
+            _ => Event::Other,
+        }
+    }
+
+    /// The interlocks a reading can trip, whatever the phase (module docs,
+    /// "Interlocks"); whether one tripped.
+    fn interlocks(&mut self, now: Duration, event: Event) -> bool {
+        match event {
+            Event::Valve => self.check_actuators(now),
+            Event::Line => self.check_return_against_line(now),
+            Event::Tube { pressure_pa, .. } => {
+                // While valve 6 connects the tube to the line, gauge 8 guards the
+                // line pressure; once 6 is shut the tube sees the tank and the
+                // tank's limit applies.
+                let limit = if self.actuators.is_closed(Component::ValveEv6) {
+                    self.cfg.tank_pressure_max_pa
+                } else {
+                    self.cfg.line_pressure_max_pa
+                };
+                if pressure_pa <= limit {
+                    return false;
+                }
+                self.trip(
+                    now,
+                    Interlock::LineOverpressure { pressure_pa },
+                    format!(
+                        "gauge 8 reads {:.0} kPa, limit {:.0} kPa",
+                        pressure_pa / 1e3,
+                        limit / 1e3
+                    ),
+                );
+                true
+            }
+            Event::Flow { .. } => {
+                // The third barrier against an overfill, independent of
+                // LS17 and LT14: the flow meter's volume alone may not
+                // exceed the tank up to its high-high level.
+                let Phase::Fill(f) = &self.phase else {
+                    return false;
+                };
+                let limit_m3 = self.cfg.level_high_high_m * self.cfg.tank_area_m2;
+                let volume_m3 = f.volume.volume_m3;
+                if volume_m3 <= limit_m3 {
+                    return false;
+                }
+                self.trip(
+                    now,
+                    Interlock::OverfillVolume { volume_m3 },
+                    format!(
+                        "flow meter 9 counted {:.3} L into the tank, more than its {:.3} L up to high-high",
+                        volume_m3 * 1e3,
+                        limit_m3 * 1e3
+                    ),
+                );
+                true
+            }
+            Event::Tank { pressure_pa } => {
                 if pressure_pa > self.cfg.tank_pressure_max_pa {
                     self.trip(
                         now,
@@ -1141,44 +1100,11 @@ impl Station {
                             self.cfg.tank_pressure_max_pa / 1e3
                         ),
                     );
-                    return;
+                    return true;
                 }
-                self.latest.p20_pa = Some(pressure_pa);
-                if self.check_return_against_line(now) {
-                    return;
-                }
-                match &mut self.phase {
-                    Phase::Rest(r) => r.tank_pa.push(t, pressure_pa),
-                    Phase::Pressurise { drain } => {
-                        let drain = *drain;
-                        // Without a line reading the return would be a guess: wait.
-                        if let Some(line) = self.latest.p5_pa {
-                            if pressure_pa >= line + self.cfg.return_margin_pa {
-                                self.transition(now, Phase::Return { drain }, Pattern::RETURN);
-                            }
-                        }
-                    }
-                    Phase::Vent if pressure_pa < self.cfg.vent_atmospheric_pa => {
-                        if self.stop_requested {
-                            self.stop_requested = false;
-                            self.transition(now, Phase::Idle { start_at: None }, Pattern::SAFE);
-                        } else {
-                            self.enter_rest(now);
-                        }
-                    }
-                    _ => {}
-                }
+                self.check_return_against_line(now)
             }
-            (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
-                let filling = matches!(self.phase, Phase::Fill(_));
-                self.still_level_m = if filling {
-                    None
-                } else {
-                    Some(self.still_level_m.map_or(level_m, |l| l.min(level_m)))
-                };
-                let rising = self
-                    .still_level_m
-                    .is_some_and(|l| level_m > l + LEVEL_RISE_AT_REST_M);
+            Event::Level { level_m } => {
                 if level_m < self.cfg.level_low_low_m && matches!(self.phase, Phase::Return { .. })
                 {
                     self.trip(
@@ -1190,84 +1116,147 @@ impl Station {
                             self.cfg.level_low_low_m * 1e3
                         ),
                     );
-                    return;
+                    return true;
                 }
-                if level_m > self.cfg.level_high_high_m && (filling || rising) {
-                    self.trip(
-                        now,
-                        Interlock::OverfillLevel { level_m },
-                        format!(
-                            "level 14 reads {:.1} mm, high-high {:.1} mm",
-                            level_m * 1e3,
-                            self.cfg.level_high_high_m * 1e3
-                        ),
-                    );
-                    return;
+                let filling = matches!(self.phase, Phase::Fill(_));
+                let rising = self
+                    .still_level_m
+                    .is_some_and(|l| level_m > l + LEVEL_RISE_AT_REST_M);
+                if level_m <= self.cfg.level_high_high_m || !(filling || rising) {
+                    return false;
                 }
-                match &mut self.phase {
-                    Phase::Rest(r) => {
-                        r.level.push(t, level_m);
-                        self.try_finish_rest(now);
-                    }
-                    Phase::Weigh(w) => {
-                        w.level.push(t, level_m);
-                        if w.mass_settled {
-                            w.level_trend.push(t, level_m);
-                        }
-                    }
-                    _ => {}
-                }
+                self.trip(
+                    now,
+                    Interlock::OverfillLevel { level_m },
+                    format!(
+                        "level 14 reads {:.1} mm, high-high {:.1} mm",
+                        level_m * 1e3,
+                        self.cfg.level_high_high_m * 1e3
+                    ),
+                );
+                true
             }
-            (Component::StrainGauge19, Reading::Mass { mass_kg, .. }) => match &mut self.phase {
-                Phase::Rest(r) => {
-                    r.mass.push(t, mass_kg);
-                    self.try_finish_rest(now);
+            Event::Mass => {
+                let Phase::Weigh(w) = &self.phase else {
+                    return false;
+                };
+                let Some((_, slope, se, span)) = w.mass_trend.trend() else {
+                    return false;
+                };
+                if !(span > 0.9 * LEAK_WINDOW_S
+                    && slope < -LEAK_RATE_KG_S
+                    && slope < -4.0 * se
+                    && self.actuators.settled())
+                {
+                    return false;
                 }
-                Phase::Weigh(w) => {
-                    w.mass.push(t, mass_kg);
-                    w.mass_trend.push(t, mass_kg);
-                    if let Some((_, slope, se, span)) = w.mass_trend.trend() {
-                        if span > 0.9 * LEAK_WINDOW_S
-                            && slope < -LEAK_RATE_KG_S
-                            && slope < -4.0 * se
-                            && self.actuators.settled()
-                        {
-                            self.trip(
-                                now,
-                                Interlock::TankLeak {
-                                    mass_rate_kg_s: slope,
-                                },
-                                format!(
-                                    "strain gauge 19: the tank loses {:.1} g/s with every valve shut",
-                                    -slope * 1e3
-                                ),
-                            );
-                            return;
-                        }
-                    }
-                    self.try_finish_weigh(now);
-                }
-                _ => {}
-            },
-            (Component::LevelSensorHigh17, Reading::LevelSwitch { wet, .. }) => {
-                self.latest.ls17_wet = Some(wet);
-                if wet && matches!(self.phase, Phase::Fill(_)) {
-                    self.end_fill(now);
-                }
+                self.trip(
+                    now,
+                    Interlock::TankLeak {
+                        mass_rate_kg_s: slope,
+                    },
+                    format!(
+                        "strain gauge 19: the tank loses {:.1} g/s with every valve shut",
+                        -slope * 1e3
+                    ),
+                );
+                true
             }
-            (Component::LevelSensorLow18, Reading::LevelSwitch { wet: false, .. }) => {
-                if let Phase::Return { drain } = self.phase {
-                    self.drained = drain;
-                    self.transition(now, Phase::Vent, Pattern::SAFE);
-                }
-            }
-            _ => {}
+            Event::Full | Event::Empty | Event::Other => false,
         }
     }
 
-    fn transition(&mut self, now: Duration, next: Phase, pattern: Pattern) {
+    /// Rest: the zeroes settle; when they have, a fill (or a drain).
+    fn rest(&mut self, now: Duration, r: Box<Rest>, event: Event) -> Next {
+        match event {
+            Event::Level { .. } | Event::Mass => self.finish_rest(now, r),
+            _ => Next::Stay(Phase::Rest(r)),
+        }
+    }
+
+    /// Fill: the gel tests, then the steps of control valve 7, until level
+    /// sensor 17 says the tank is full.
+    fn fill(&mut self, now: Duration, mut f: Box<Fill>, event: Event) -> Next {
+        let t = secs(now);
+        match event {
+            Event::Full => return Next::Go(self.weigh_phase(f)),
+            Event::Tube { dp_pa, .. } if f.gel.active() => {
+                let dp = dp_pa - f.baseline.dp_zero_pa.0;
+                self.gel_input(now, &mut f, gel::GelInput::Dp(t, dp));
+            }
+            Event::Flow { flow_m3_s } if f.gel.active() => {
+                let q = flow_m3_s - f.baseline.flow_zero_m3_s.0;
+                self.gel_input(now, &mut f, gel::GelInput::Flow(t, q));
+            }
+            Event::Tube { .. } | Event::Flow { .. } if !f.finishing => {
+                self.evaluate_step(now, &mut f);
+            }
+            _ => {}
+        }
+        Next::Stay(Phase::Fill(f))
+    }
+
+    /// Weigh: strain gauge 19 settles; then the record, and the pressurise.
+    fn weigh(&mut self, now: Duration, w: Box<Weigh>, event: Event) -> Next {
+        match event {
+            Event::Mass => self.finish_weigh(now, w),
+            _ => Next::Stay(Phase::Weigh(w)),
+        }
+    }
+
+    /// Pressurise: until gauge 20 exceeds the line (gauge 5) by the margin.
+    fn pressurise(&mut self, drain: bool, event: Event) -> Next {
+        // Without a line reading the return would be a guess: wait.
+        if let (Event::Tank { pressure_pa }, Some(line_pa)) = (event, self.latest.p5_pa) {
+            if pressure_pa >= line_pa + self.cfg.return_margin_pa {
+                return Next::Go(Phase::Return { drain });
+            }
+        }
+        Next::Stay(Phase::Pressurise { drain })
+    }
+
+    /// Return: valve 21 open until level sensor 18 goes dry.
+    fn return_to_line(&mut self, drain: bool, event: Event) -> Next {
+        match event {
+            Event::Empty => {
+                self.drained = drain;
+                Next::Go(Phase::Vent)
+            }
+            _ => Next::Stay(Phase::Return { drain }),
+        }
+    }
+
+    /// Vent: until gauge 20 reads atmospheric; then a rest, or idle if a
+    /// stop was asked for.
+    fn vent(&mut self, event: Event) -> Next {
+        match event {
+            Event::Tank { pressure_pa } if pressure_pa < self.cfg.vent_atmospheric_pa => {
+                if self.stop_requested {
+                    self.stop_requested = false;
+                    Next::Go(Phase::Idle { start_at: None })
+                } else {
+                    Next::Go(self.rest_phase())
+                }
+            }
+            _ => Next::Stay(Phase::Vent),
+        }
+    }
+
+    /// Put a handler's decision into effect; `from` is the phase it handled.
+    fn advance(&mut self, now: Duration, from: PhaseName, next: Next) {
+        match next {
+            Next::Stay(phase) => self.phase = phase,
+            Next::Go(phase) => self.set_phase(now, from, phase),
+            Next::Trip(phase, interlock, message) => {
+                self.phase = phase;
+                self.trip(now, interlock, message);
+            }
+        }
+    }
+
+    fn transition(&mut self, now: Duration, next: Phase) {
         let from = self.phase.name();
-        self.set_phase(now, from, next, pattern);
+        self.set_phase(now, from, next);
     }
 
     /// The held record goes out flagged [`Flag::DensityUnconfirmed`]: no
@@ -1275,53 +1264,70 @@ impl Station {
     fn flush_unconfirmed(&mut self) {
         if let Some(mut record) = self.unconfirmed.take() {
             record.flags.push(Flag::DensityUnconfirmed);
-            self.out.push_back(Output::Record(record));
+            self.link.push(Output::Record(record));
         }
     }
 
-    fn set_phase(&mut self, now: Duration, from: PhaseName, next: Phase, pattern: Pattern) {
+    /// Enter `next` at `now` (from `from`): its valves, control valve 7
+    /// closed outside the fill, the phase change; a fill then sets its
+    /// first setpoint.
+    fn set_phase(&mut self, now: Duration, from: PhaseName, next: Phase) {
         if matches!(next, Phase::Idle { .. } | Phase::Faulted) {
             self.flush_unconfirmed();
         }
         self.phase = next;
         self.phase_since = now;
         let mut msgs = Vec::new();
-        self.actuators.apply(now, pattern, &mut msgs);
-        if pattern != Pattern::FILL {
-            self.actuators.set_cv7(0.0, &mut msgs);
-        }
+        self.actuators.apply(now, self.phase.valves(), &mut msgs);
+        let first_pa = match &self.phase {
+            // Invariant: a plan has at least one step (validated config,
+            // and `step_plan::next_plan` never returns an empty one).
+            Phase::Fill(f) => Some(f.gel.cv7_pa().unwrap_or(f.plan[0])),
+            _ => {
+                self.actuators.set_cv7(0.0, &mut msgs);
+                None
+            }
+        };
         self.send(msgs);
         let to = self.phase.name();
-        tracing::debug!(station = %self.cfg.name, ?from, ?to, t = secs(now), "phase");
-        self.out.push_back(Output::Phase(PhaseChange {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            from,
-            to,
-            cycle: self.cycle,
-            rearmed: self.rearmed.take(),
-        }));
+        self.link.phase_change(now, from, to, self.cycle);
+        if let Some(p) = first_pa {
+            self.set_cv7(p);
+        }
+    }
+
+    /// Control valve 7's setpoint (a frame if it changed).
+    fn set_cv7(&mut self, pressure_pa: f64) {
+        let mut msgs = Vec::new();
+        self.actuators.set_cv7(pressure_pa, &mut msgs);
+        self.send(msgs);
     }
 
     fn enter_rest(&mut self, now: Duration) {
+        let rest = self.rest_phase();
+        self.transition(now, rest);
+    }
+
+    /// A new rest, its windows empty.
+    fn rest_phase(&mut self) -> Phase {
         // A rest starts the watch for mud coming in afresh (after an
         // operator start the level may have jumped while faulted).
         self.still_level_m = None;
         let w = self.cfg.steady_window_s;
-        let rest = Rest {
+        Phase::Rest(Box::new(Rest {
             mass: SteadyWindow::new(w),
             level: SteadyWindow::new(w),
             dp_zero: SteadyWindow::new(w),
             flow_zero: SteadyWindow::new(w),
             tank_pa: SteadyWindow::new(w),
-        };
-        self.transition(now, Phase::Rest(Box::new(rest)), Pattern::SAFE);
+        }))
     }
 
-    fn try_finish_rest(&mut self, now: Duration) {
-        let Phase::Rest(r) = &self.phase else { return };
+    /// The rest is over once its zeroes are steady: the baseline, the last
+    /// cycle's record confirmed, and the fill (or a drain of a full tank).
+    fn finish_rest(&mut self, now: Duration, r: Box<Rest>) -> Next {
         if secs(now - self.phase_since) < self.cfg.rest_min_s || !self.actuators.settled() {
-            return;
+            return Next::Stay(Phase::Rest(r));
         }
         let rel = self.cfg.weigh_rel_tol;
         // Zeroes count only once the vent's tail has died away (gauge 20 flat).
@@ -1331,7 +1337,7 @@ impl Station {
             && r.dp_zero.is_steady(0.0, STEADY_ABS_DP_PA)
             && r.flow_zero.is_steady(0.0, STEADY_ABS_FLOW_M3_S))
         {
-            return;
+            return Next::Stay(Phase::Rest(r));
         }
         let [m, l, z, q] =
             [&r.mass, &r.level, &r.dp_zero, &r.flow_zero].map(|w| window_stats(w, f64::MIN));
@@ -1343,23 +1349,17 @@ impl Station {
                 // Drained and still full: a level instrument is lying (LS17
                 // stuck wet, LT14 stuck high). Draining again would loop.
                 let level_m = l.mean();
-                self.trip(
-                    now,
-                    Interlock::FullAfterDrain {
-                        level_m,
-                        ls17_wet: self.latest.ls17_wet == Some(true),
-                    },
-                    format!(
-                        "tank still full after a drain: level 14 reads {:.1} mm, level sensor 17 {}",
-                        level_m * 1e3,
-                        if self.latest.ls17_wet == Some(true) { "wet" } else { "dry" }
-                    ),
+                let ls17_wet = self.latest.ls17_wet == Some(true);
+                let message = format!(
+                    "tank still full after a drain: level 14 reads {:.1} mm, level sensor 17 {}",
+                    level_m * 1e3,
+                    if ls17_wet { "wet" } else { "dry" }
                 );
-                return;
+                let interlock = Interlock::FullAfterDrain { level_m, ls17_wet };
+                return Next::Trip(Phase::Rest(r), interlock, message);
             }
             tracing::info!(station = %self.cfg.name, level_m = l.mean(), "tank full at rest: drain first");
-            self.transition(now, Phase::Pressurise { drain: true }, Pattern::PRESSURISE);
-            return;
+            return Next::Go(Phase::Pressurise { drain: true });
         }
         let baseline = Baseline {
             mass_kg: (m.mean(), m.std_of_mean()),
@@ -1384,15 +1384,19 @@ impl Station {
             if moved {
                 withdraw_density(&mut record, Flag::TareMoved);
             }
-            self.out.push_back(Output::Record(record));
+            self.link.push(Output::Record(record));
         }
-        let flags = Vec::new();
         self.last_rest = Some((m.mean(), l.mean()));
         self.drained = false;
         self.cycle += 1;
-        self.lost_at_fill_start = self.lost_frames;
+        self.lost_at_fill_start = self.link.lost_frames;
+        Next::Go(Phase::Fill(Box::new(self.fill_phase(now, baseline))))
+    }
+
+    /// A new fill from `baseline`, with the gel tests that are due.
+    fn fill_phase(&mut self, now: Duration, baseline: Baseline) -> Fill {
         let w = self.cfg.steady_window_s;
-        let fill = Fill {
+        let mut fill = Fill {
             baseline,
             started: now,
             step: 0,
@@ -1402,7 +1406,7 @@ impl Station {
             steady: None,
             steps: Vec::new(),
             finishing: false,
-            flags,
+            flags: Vec::new(),
             volume: FlowVolume::default(),
             gas: Stats::default(),
             plan: self.plan.clone(),
@@ -1414,7 +1418,6 @@ impl Station {
             gel: gel::GelRun::default(),
             timeout_s: self.cfg.fill_timeout_s,
         };
-        let mut fill = fill;
         // A survey (the first cycle of an adaptive plan) learns the mud: its
         // top step may not move it (a heavy mud flows at none of the
         // configured steps), so it would not shear. The gels wait for a
@@ -1443,21 +1446,13 @@ impl Station {
             );
             fill.gel = gel::GelRun::new(tests, setup, now);
         }
-        // Invariant: a plan has at least one step (validated config, and
-        // `step_plan::next_plan` never returns an empty one).
-        let first_pa = fill.gel.cv7_pa().unwrap_or(fill.plan[0]);
-        self.transition(now, Phase::Fill(Box::new(fill)), Pattern::FILL);
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(first_pa, &mut msgs);
-        self.send(msgs);
+        fill
     }
 
-    fn evaluate_step(&mut self, now: Duration) {
+    /// The step is measured once Δp and flow have been steady for
+    /// `step_steady_s`.
+    fn evaluate_step(&mut self, now: Duration, f: &mut Fill) {
         let rel = self.cfg.steady_rel_tol;
-        let step_steady_s = self.cfg.step_steady_s;
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         let steady =
             f.dp.is_steady(rel, STEADY_ABS_DP_PA) && f.flow.is_steady(rel, STEADY_ABS_FLOW_M3_S);
         if !steady {
@@ -1476,20 +1471,17 @@ impl Station {
             });
         }
         let Some(s) = &f.steady else { return };
-        if secs(now) - s.from_s >= step_steady_s {
-            self.next_step(now, true);
+        if secs(now) - s.from_s >= self.cfg.step_steady_s {
+            self.next_step(now, f, true);
         }
     }
 
     /// Close the current step (measured or timed out) and move to the next.
-    fn next_step(&mut self, now: Duration, measured: bool) {
+    fn next_step(&mut self, now: Duration, f: &mut Fill, measured: bool) {
         let (q_step, p_step) = rounding_steps(
             self.cfg.flow_resolution_m3_s,
             self.cfg.pressure_resolution_pa,
         );
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         let setpoint_pa = f.plan[f.step];
         if measured {
             if let Some(s) = f.steady.take() {
@@ -1528,62 +1520,49 @@ impl Station {
             };
             f.finish_pa
         };
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(next, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(next);
     }
 
     /// The mud hardly flows at the finish setpoint: double it, up to the
     /// plan's ceiling.
-    fn raise_finish(&mut self, now: Duration) {
+    fn raise_finish(&mut self, now: Duration, f: &mut Fill) {
         let ceiling = PLAN_LINE_SHARE * self.cfg.line_pressure_max_pa;
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
         f.finish_pa = (2.0 * f.finish_pa).min(ceiling);
         f.step_since = now;
         let next = f.finish_pa;
         tracing::info!(station = %self.cfg.name, finish_pa = next, "no flow at the finish: raised");
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(next, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(next);
     }
 
-    fn end_fill(&mut self, now: Duration) {
-        let from = self.phase.name();
-        let Phase::Fill(mut fill) = std::mem::replace(&mut self.phase, Phase::Faulted) else {
-            return;
-        };
+    /// The weigh after `fill` (level sensor 17 ended it).
+    fn weigh_phase(&mut self, mut fill: Box<Fill>) -> Phase {
         if !fill.finishing {
             fill.flags.push(Flag::FillEndedEarly);
         }
         let w = self.cfg.steady_window_s;
-        let weigh = Weigh {
+        Phase::Weigh(Box::new(Weigh {
             fill,
             mass: SteadyWindow::new(w),
             level: SteadyWindow::new(w),
             level_trend: SteadyWindow::new(self.cfg.gas_check_s),
             mass_trend: SteadyWindow::new(LEAK_WINDOW_S),
             mass_settled: false,
-        };
-        self.set_phase(now, from, Phase::Weigh(Box::new(weigh)), Pattern::SAFE);
+        }))
     }
 
-    fn try_finish_weigh(&mut self, now: Duration) {
+    /// The weigh is over once the mass and the level are steady (and the
+    /// level watched long enough for gas): the record, and the pressurise.
+    fn finish_weigh(&mut self, now: Duration, mut w: Box<Weigh>) -> Next {
         let rel = self.cfg.weigh_rel_tol;
-        let Phase::Weigh(w) = &mut self.phase else {
-            return;
-        };
         if !self.actuators.settled() || !w.mass.is_steady(rel, STEADY_ABS_MASS_KG) {
-            return;
+            return Next::Stay(Phase::Weigh(w));
         }
         w.mass_settled = true;
         let watched_s = w.level_trend.trend().map_or(0.0, |t| t.3);
         if !w.level.is_steady(rel, STEADY_ABS_LEVEL_M) || watched_s < 0.9 * self.cfg.gas_check_s {
-            return;
+            return Next::Stay(Phase::Weigh(w));
         }
-        let Phase::Weigh(w) = &self.phase else { return };
-        let mut record = self.build_record(now, w);
+        let mut record = self.build_record(now, &w);
         if record.density_kg_m3.is_some() {
             self.last_density_kg_m3 = record.density_kg_m3;
         }
@@ -1604,8 +1583,7 @@ impl Station {
             }
         }
         if self.cfg.step_plan == StepPlanMode::Adaptive {
-            let ran = w.fill.plan.clone();
-            self.adapt_plan(&record, &ran);
+            self.adapt_plan(&record, &w.fill.plan);
         }
         if self.calibrating {
             self.calibration_cycle_done(&mut record);
@@ -1617,9 +1595,9 @@ impl Station {
         if record.density_kg_m3.is_some() || record.density_flow_meter_kg_m3.is_some() {
             self.unconfirmed = Some(Box::new(record));
         } else {
-            self.out.push_back(Output::Record(Box::new(record)));
+            self.link.push(Output::Record(Box::new(record)));
         }
-        self.transition(now, Phase::Pressurise { drain: false }, Pattern::PRESSURISE);
+        Next::Go(Phase::Pressurise { drain: false })
     }
 
     fn build_record(&self, now: Duration, w: &Weigh) -> CycleRecord {
@@ -1792,7 +1770,10 @@ impl Station {
                 flags.push(Flag::ModelMisfit);
             }
         }
-        let lost = self.lost_frames.saturating_sub(self.lost_at_fill_start);
+        let lost = self
+            .link
+            .lost_frames
+            .saturating_sub(self.lost_at_fill_start);
         if lost > 0 {
             flags.push(Flag::FramesLost);
         }
@@ -1865,10 +1846,7 @@ impl Station {
 
     /// Feed the fill's running gel test; when one finishes, note it in the
     /// schedule, and when the last finishes, start the fill's steps.
-    fn gel_input(&mut self, now: Duration, input: gel::GelInput) {
-        let Phase::Fill(f) = &mut self.phase else {
-            return;
-        };
+    fn gel_input(&mut self, now: Duration, f: &mut Fill, input: gel::GelInput) {
         if let Some((kind, result)) = f.gel.handle(now, input) {
             tracing::info!(station = %self.cfg.name, ?kind, ?result, "gel test");
             if result != gel::GelResult::NoStop {
@@ -1886,9 +1864,7 @@ impl Station {
                 f.plan[0]
             }
         };
-        let mut msgs = Vec::new();
-        self.actuators.set_cv7(setpoint_pa, &mut msgs);
-        self.send(msgs);
+        self.set_cv7(setpoint_pa);
     }
 
     /// Place the next cycle's steps from what this record learned.
@@ -1948,33 +1924,98 @@ impl Station {
             None => {}
         }
     }
+}
 
-    /// Trip an interlock: safe state, fault record (once per cause until the
-    /// operator starts the station again).
-    fn trip(&mut self, now: Duration, interlock: Interlock, message: String) {
-        let key = interlock.key();
-        if self.raised.contains(&key) {
-            return;
-        }
-        self.raised.push(key);
-        let running = !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
-            && !self.stop_requested;
-        self.rearm.tripped(&interlock, running);
-        // The last cycle's record, still waiting for a rest that will not
-        // come now, goes out before the fault (it is that cycle's).
+impl Machine for Station {
+    fn link(&self) -> &Link {
+        &self.link
+    }
+
+    fn link_mut(&mut self) -> &mut Link {
+        &mut self.link
+    }
+
+    fn phase_name(&self) -> PhaseName {
+        self.phase.name()
+    }
+
+    fn running(&self) -> bool {
+        !matches!(self.phase, Phase::Idle { start_at: None } | Phase::Faulted)
+            && !self.stop_requested
+    }
+
+    /// The last cycle's record, still waiting for a rest that will not come
+    /// now, goes out before the fault (it is that cycle's).
+    fn before_fault(&mut self) {
         self.flush_unconfirmed();
-        let phase = self.phase.name();
-        tracing::warn!(station = %self.cfg.name, ?phase, %message, "interlock");
-        self.out.push_back(Output::Fault(FaultRecord {
-            station: self.cfg.name.clone(),
-            at_s: secs(now),
-            phase,
-            interlock,
-            message,
-        }));
+    }
+
+    fn to_safe(&mut self, now: Duration) {
         self.stop_requested = false;
         if !matches!(self.phase, Phase::Faulted) {
-            self.transition(now, Phase::Faulted, Pattern::SAFE);
+            self.transition(now, Phase::Faulted);
         }
+    }
+
+    fn command_all(&mut self, now: Duration) {
+        let mut msgs = Vec::new();
+        self.actuators.all_commands(&mut msgs);
+        self.actuators.refresh_due(now, &mut Vec::new());
+        self.send(msgs);
+    }
+
+    fn restart_allowance(&mut self, now: Duration) {
+        self.actuators.restart_allowance(now);
+    }
+
+    fn unlatch(&mut self, now: Duration, start_at: Option<Duration>) {
+        self.stop_requested = false;
+        self.transition(now, Phase::Idle { start_at });
+    }
+
+    fn bus_resume_s(&self) -> f64 {
+        self.cfg.bus_resume_s
+    }
+}
+
+impl StationCore for Station {
+    fn name(&self) -> &str {
+        &self.cfg.name
+    }
+    fn slot(&self) -> StationSlot {
+        self.link.slot
+    }
+    fn phase(&self) -> PhaseName {
+        self.phase.name()
+    }
+    fn lost_frames(&self) -> u64 {
+        self.link.lost_frames
+    }
+    fn repeated_frames(&self) -> u64 {
+        self.link.repeated_frames
+    }
+    fn handle_message(&mut self, now: Duration, msg: &Message) {
+        Station::handle_message(self, now, msg);
+    }
+    fn handle_command(&mut self, now: Duration, cmd: OperatorCommand) {
+        Station::handle_command(self, now, cmd);
+    }
+    fn handle_timeout(&mut self, now: Duration) {
+        Station::handle_timeout(self, now);
+    }
+    fn handle_bus_lost(&mut self, now: Duration, state: &'static str) {
+        self.bus_lost(now, state);
+    }
+    fn handle_bus_restored(&mut self, now: Duration) {
+        self.bus_restored(now);
+    }
+    fn handle_stall(&mut self, now: Duration, gap: Duration) {
+        Station::handle_stall(self, now, gap);
+    }
+    fn poll_timeout(&self) -> Option<Duration> {
+        Station::poll_timeout(self)
+    }
+    fn poll_output(&mut self) -> Option<Output> {
+        self.link.poll_output()
     }
 }
