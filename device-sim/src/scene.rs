@@ -30,177 +30,12 @@ use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// The built-in scenes: (name, TOML text). The `fault-…` scenes are the
-/// fault matrix (docs/faults.md): the `oil` scene with one fault each.
-pub const BUILTIN: &[(&str, &str)] = &[
-    ("helical-mud", include_str!("../scenes/helical-mud.toml")),
-    ("helical-oil", include_str!("../scenes/helical-oil.toml")),
-    (
-        "helical-hb-mud",
-        include_str!("../scenes/helical-hb-mud.toml"),
-    ),
-    (
-        "helical-bingham",
-        include_str!("../scenes/helical-bingham.toml"),
-    ),
-    (
-        "helical-hb-default",
-        include_str!("../scenes/helical-hb-default.toml"),
-    ),
-    ("water", include_str!("../scenes/water.toml")),
-    ("oil", include_str!("../scenes/oil.toml")),
-    (
-        "mud-power-law",
-        include_str!("../scenes/mud-power-law.toml"),
-    ),
-    (
-        "mud-herschel-bulkley",
-        include_str!("../scenes/mud-herschel-bulkley.toml"),
-    ),
-    ("mud-hb-light", include_str!("../scenes/mud-hb-light.toml")),
-    (
-        "mud-hb-weighted",
-        include_str!("../scenes/mud-hb-weighted.toml"),
-    ),
-    ("mud-hb-heavy", include_str!("../scenes/mud-hb-heavy.toml")),
-    ("mud-bingham", include_str!("../scenes/mud-bingham.toml")),
-    ("oil-warming", include_str!("../scenes/oil-warming.toml")),
-    ("mud-warming", include_str!("../scenes/mud-warming.toml")),
-    ("mud-gas", include_str!("../scenes/mud-gas.toml")),
-    (
-        "mud-thixotropic",
-        include_str!("../scenes/mud-thixotropic.toml"),
-    ),
-    (
-        "mud-suspension",
-        include_str!("../scenes/mud-suspension.toml"),
-    ),
-    ("quick-oil", include_str!("../scenes/quick-oil.toml")),
-    (
-        "quick-helical",
-        include_str!("../scenes/quick-helical.toml"),
-    ),
-    (
-        "fault-ev6-stuck-open",
-        include_str!("../scenes/fault-ev6-stuck-open.toml"),
-    ),
-    (
-        "fault-ev6-stuck-closed",
-        include_str!("../scenes/fault-ev6-stuck-closed.toml"),
-    ),
-    (
-        "fault-ev10-stuck-open",
-        include_str!("../scenes/fault-ev10-stuck-open.toml"),
-    ),
-    (
-        "fault-ev10-stuck-closed",
-        include_str!("../scenes/fault-ev10-stuck-closed.toml"),
-    ),
-    (
-        "fault-ev21-stuck-open",
-        include_str!("../scenes/fault-ev21-stuck-open.toml"),
-    ),
-    (
-        "fault-ev21-stuck-closed",
-        include_str!("../scenes/fault-ev21-stuck-closed.toml"),
-    ),
-    (
-        "fault-dv16-stuck-open",
-        include_str!("../scenes/fault-dv16-stuck-open.toml"),
-    ),
-    (
-        "fault-dv16-stuck-closed",
-        include_str!("../scenes/fault-dv16-stuck-closed.toml"),
-    ),
-    (
-        "fault-ev10-feedback-lost",
-        include_str!("../scenes/fault-ev10-feedback-lost.toml"),
-    ),
-    (
-        "fault-ls17-dead",
-        include_str!("../scenes/fault-ls17-dead.toml"),
-    ),
-    (
-        "fault-ls17-lt14-dead",
-        include_str!("../scenes/fault-ls17-lt14-dead.toml"),
-    ),
-    (
-        "fault-ls17-stuck-wet",
-        include_str!("../scenes/fault-ls17-stuck-wet.toml"),
-    ),
-    (
-        "fault-ls18-dead",
-        include_str!("../scenes/fault-ls18-dead.toml"),
-    ),
-    (
-        "fault-pg20-stuck-low",
-        include_str!("../scenes/fault-pg20-stuck-low.toml"),
-    ),
-    (
-        "fault-compressor-not-starting",
-        include_str!("../scenes/fault-compressor-not-starting.toml"),
-    ),
-    (
-        "fault-line-lost-mid-fill",
-        include_str!("../scenes/fault-line-lost-mid-fill.toml"),
-    ),
-    (
-        "fault-fm9-frames-stop",
-        include_str!("../scenes/fault-fm9-frames-stop.toml"),
-    ),
-    (
-        "fault-sg19-heartbeat-stops",
-        include_str!("../scenes/fault-sg19-heartbeat-stops.toml"),
-    ),
-    (
-        "fault-frames-duplicated",
-        include_str!("../scenes/fault-frames-duplicated.toml"),
-    ),
-    (
-        "fault-frames-reordered",
-        include_str!("../scenes/fault-frames-reordered.toml"),
-    ),
-    (
-        "fault-garbage-burst",
-        include_str!("../scenes/fault-garbage-burst.toml"),
-    ),
-    (
-        "fault-line-surge-in-return",
-        include_str!("../scenes/fault-line-surge-in-return.toml"),
-    ),
-    (
-        "fault-tank-leak",
-        include_str!("../scenes/fault-tank-leak.toml"),
-    ),
-    (
-        "fault-lt14-drift",
-        include_str!("../scenes/fault-lt14-drift.toml"),
-    ),
-    (
-        "fault-lt14-frozen",
-        include_str!("../scenes/fault-lt14-frozen.toml"),
-    ),
-    (
-        "fault-sg19-drift",
-        include_str!("../scenes/fault-sg19-drift.toml"),
-    ),
-    (
-        "fault-sg19-saturated",
-        include_str!("../scenes/fault-sg19-saturated.toml"),
-    ),
-    (
-        "fault-gas-slug",
-        include_str!("../scenes/fault-gas-slug.toml"),
-    ),
-    (
-        "fault-bus-off",
-        include_str!("../scenes/fault-bus-off.toml"),
-    ),
-    (
-        "load-saturated-bus",
-        include_str!("../scenes/load-saturated-bus.toml"),
-    ),
-];
+/// The built-in scenes: (name, TOML text), one per file `scenes/NAME.toml`,
+/// registered by `build.rs` (a new scene is a file) in its order: by family
+/// (helical, water, oil, muds, quick, fault, load), then by name. The
+/// `fault-…` scenes are the fault matrix (docs/faults.md): the `oil` scene
+/// with one fault each.
+pub const BUILTIN: &[(&str, &str)] = include!(concat!(env!("OUT_DIR"), "/builtin_scenes.rs"));
 
 /// `base = "NAME"`: the scene is the built-in scene NAME with this file's
 /// tables laid over it (tables merge key by key; any other value, arrays
@@ -1005,5 +840,48 @@ impl Scene {
             calibration: file.calibration,
             faults,
         })
+    }
+}
+
+#[cfg(test)]
+mod builtin_tests {
+    use super::*;
+
+    /// Every file in `scenes/` is a built-in scene under its name, loads,
+    /// and nothing else is listed.
+    #[test]
+    fn every_scene_file_loads_and_is_listed() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenes");
+        let mut files: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .map(|p| p.file_stem().unwrap().to_str().unwrap().to_string())
+            .collect();
+        files.sort();
+        let mut listed: Vec<String> = BUILTIN.iter().map(|(n, _)| n.to_string()).collect();
+        listed.sort();
+        assert_eq!(files, listed);
+        for (name, text) in BUILTIN {
+            let on_disk = std::fs::read_to_string(dir.join(format!("{name}.toml"))).unwrap();
+            assert_eq!(*text, on_disk, "{name}");
+            Scene::load(name).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+        assert!(BUILTIN.len() >= 50, "{} scenes", BUILTIN.len());
+    }
+
+    /// The order by family: helical, water, oil, muds, quick, fault, load.
+    #[test]
+    fn the_built_ins_are_in_family_order() {
+        let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
+        let pos = |n: &str| names.iter().position(|x| *x == n).unwrap();
+        assert!(pos("helical-oil") < pos("water"));
+        assert_eq!(pos("water") + 1, pos("oil"), "the error lists water, oil");
+        assert!(pos("oil-warming") < pos("mud-bingham"));
+        assert!(pos("mud-warming") < pos("quick-oil"));
+        assert!(pos("quick-oil") < pos("fault-bus-off"));
+        assert_eq!(names.last(), Some(&"load-saturated-bus"));
+        let e = Scene::load("no-such-scene").unwrap_err().to_string();
+        assert!(e.contains("water, oil"), "{e}");
     }
 }
