@@ -65,6 +65,62 @@ pub fn speed_problem(speed: f64) -> Option<String> {
     })
 }
 
+/// The fastest `rheod demo --http --speed`: the service's own timeouts run
+/// on the same clock (a request's headers within 10 s), so at 100 times
+/// real time a client still has 0.1 s of wall time to send them.
+pub const HTTP_SPEED_MAX: f64 = 100.0;
+
+/// Why `speed` cannot be `rheod demo --http --speed`, if it cannot: from
+/// [`SPEED_MIN`] to [`HTTP_SPEED_MAX`] (no "as fast as possible": a
+/// browser has to keep up with the page).
+pub fn http_speed_problem(speed: f64) -> Option<String> {
+    (!(SPEED_MIN..=HTTP_SPEED_MAX).contains(&speed)).then(|| {
+        format!(
+            "--speed with --http must be from {SPEED_MIN} to {HTTP_SPEED_MAX} (1: real time), got {speed:?}"
+        )
+    })
+}
+
+/// The longest step of simulated time [`pace_clock`] moves the clock by at
+/// once: well under the loop's stall bound (`run::LOOP_STALL_MIN`, 250 ms),
+/// so that a timer fired by a step is never late enough to look like a
+/// stalled loop.
+const PACE_STEP: Duration = Duration::from_millis(50);
+
+/// `rheod demo --http --speed X`: move tokio's paused clock (the runtime is
+/// built with `start_paused`) on at `speed` times the wall clock, forever,
+/// so that the station loop, the simulated rigs and the service, which all
+/// sleep on that clock, run `speed` times real time. The wall time passes in
+/// a blocking task, which keeps the paused clock from auto-advancing (tokio
+/// does not jump to the next timer while one runs); the clock is then moved
+/// in steps of at most [`PACE_STEP`], each letting the tasks whose timers it
+/// fired run before the next. `speed` is in [`SPEED_MIN`]..=
+/// [`HTTP_SPEED_MAX`] (see [`http_speed_problem`]).
+pub async fn pace_clock(speed: f64) {
+    let wall_nap = PACE_STEP
+        .div_f64(speed.max(SPEED_MIN))
+        .clamp(Duration::from_millis(1), Duration::from_millis(10));
+    let wall0 = Instant::now();
+    let mut advanced = Duration::ZERO;
+    loop {
+        if tokio::task::spawn_blocking(move || std::thread::sleep(wall_nap))
+            .await
+            .is_err()
+        {
+            // The runtime is shutting down.
+            return;
+        }
+        // Bounded speed: the simulated time of any wall time a demo runs
+        // fits a Duration (100 × 2^64 s would not, centuries from now).
+        let target = wall0.elapsed().mul_f64(speed);
+        while advanced < target {
+            let step = (target - advanced).min(PACE_STEP);
+            tokio::time::advance(step).await;
+            advanced += step;
+        }
+    }
+}
+
 /// A built-in scene by name, else a scene file by path. Unlike
 /// [`Scene::load`] alone, a file that exists but cannot be read is reported
 /// with its path and the real reason (permission denied, a directory), not

@@ -1,5 +1,7 @@
 //! `rheod`: the shell and the service around the `rheo-core` stations.
 //!
+//! - [`cli`]: the command line's definition (clap), shared by the binary,
+//!   its completions and its man page;
 //! - [`run`]: `rheod run`, the tokio loop: one `select!` over the bus, the
 //!   stations' deadline, operator commands and shutdown;
 //! - [`service`]: what runs beside the loop: the record store, HTTP and the
@@ -16,6 +18,7 @@ pub mod analyze;
 #[cfg(feature = "sim")]
 pub mod calibrate;
 pub mod calibration_file;
+pub mod cli;
 #[cfg(feature = "sim")]
 pub mod demo;
 pub mod run;

@@ -104,7 +104,13 @@ fn bad_arguments_give_a_clear_error() {
             "not a valid number",
         ),
         (&["demo", "--scene", "oil", "--speed", "-1"][..], "--speed"),
-        (&["frobnicate"][..], "unknown command"),
+        // clap's wording (issue 16): the unknown subcommand is named.
+        (&["frobnicate"][..], "unrecognized subcommand 'frobnicate'"),
+        (&["demo", "--scene=oil", "--cylces=2"][..], "--cylces"),
+        (
+            &["demo", "--http", "127.0.0.1:0", "--cycles", "2"][..],
+            "--cycles",
+        ),
         (
             &[
                 "analyze",
@@ -114,7 +120,8 @@ fn bad_arguments_give_a_clear_error() {
                 "--length",
                 "2",
             ][..],
-            "--input is required",
+            // clap's wording (issue 16): the missing option is named.
+            "required arguments were not provided:\n  --input <FILE.csv>",
         ),
     ] {
         let out = rheod(args);
@@ -786,4 +793,148 @@ fn calibrate_with_a_scene_writes_the_file_and_the_demo_cites_it() {
         );
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 16: `--help` and `--version` on stdout with exit 0, help for each
+/// subcommand both ways, `--key=value`, completions and a man page.
+#[test]
+fn help_version_and_the_generated_completions_and_man_page() {
+    let out = rheod(&["--help"]);
+    assert_eq!(out.status.code(), Some(0));
+    let help = String::from_utf8(out.stdout).unwrap();
+    for sub in [
+        "run",
+        "check-config",
+        "demo",
+        "decode",
+        "calibrate",
+        "analyze",
+        "model",
+        "completions",
+        "man",
+    ] {
+        assert!(help.contains(&format!("  {sub} ")), "{sub} in {help}");
+    }
+    assert!(out.stderr.is_empty());
+    let out = rheod(&["--version"]);
+    assert_eq!(out.status.code(), Some(0));
+    assert_eq!(
+        String::from_utf8(out.stdout).unwrap().trim(),
+        format!("rheod {}", env!("CARGO_PKG_VERSION"))
+    );
+    for args in [&["help", "demo"][..], &["demo", "--help"]] {
+        let out = rheod(args);
+        assert_eq!(out.status.code(), Some(0), "{args:?}");
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert!(
+            text.contains("--speed <X>") && text.contains("--http <ADDR>"),
+            "{text}"
+        );
+    }
+    let out = rheod(&["analyze", "helical", "--help"]);
+    assert!(String::from_utf8(out.stdout)
+        .unwrap()
+        .contains("--second-length <M>"));
+    // --key=value and --key value alike.
+    let a = rheod(&[
+        "model",
+        "helical",
+        "--height=0.002",
+        "--width",
+        "0.008",
+        "--n=1",
+        "--consistency",
+        "0.02",
+        "--gradient=16000",
+    ]);
+    let b = rheod(&[
+        "model",
+        "helical",
+        "--height",
+        "0.002",
+        "--width=0.008",
+        "--n",
+        "1",
+        "--consistency=0.02",
+        "--gradient",
+        "16000",
+    ]);
+    assert!(a.status.success(), "{}", String::from_utf8_lossy(&a.stderr));
+    assert_eq!(a.stdout, b.stdout);
+    for shell in ["bash", "zsh", "fish"] {
+        let out = rheod(&["completions", shell]);
+        assert_eq!(out.status.code(), Some(0), "{shell}");
+        let text = String::from_utf8(out.stdout).unwrap();
+        assert!(
+            text.contains("check-config") && text.contains("oil-viscosity"),
+            "{shell}"
+        );
+    }
+    let out = rheod(&["man"]);
+    assert_eq!(out.status.code(), Some(0));
+    let page = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        page.starts_with(".ie") || page.contains(".TH rheod"),
+        "{page}"
+    );
+    assert!(rheod(&["completions", "tcsh"]).status.code() == Some(2));
+}
+
+/// Issue 16: `demo --http --speed X` runs the loop, the simulated rigs and
+/// the service at X times real time (tokio's clock, paced): the stations'
+/// clock in the records runs ahead of the wall clock by about X, far more
+/// than real time could, and the paced clock never looks like a stalled
+/// loop. The ratio, not a duration, is checked: the pacer moves the clock
+/// by `speed` × the wall time that passed, however busy the machine.
+#[test]
+fn demo_http_speed_runs_the_service_faster_than_real_time() {
+    use std::io::BufRead;
+    let dir = scratch("http-speed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rheod"))
+        .args(["demo", "--http=127.0.0.1:0", "--speed=50", "--data-dir"])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            if tx.send((std::time::Instant::now(), line)).is_err() {
+                break;
+            }
+        }
+    });
+    let mut ready_at = None;
+    let mut seen = Vec::new();
+    let found = loop {
+        let Ok((at, line)) = rx.recv_timeout(std::time::Duration::from_secs(120)) else {
+            break None;
+        };
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        if v["event"] == "ready" {
+            ready_at = Some(at);
+        }
+        let t_s = v["t_s"].as_f64().unwrap_or(0.0);
+        seen.push(line);
+        if let Some(r) = ready_at {
+            if v["event"] == "phase" && t_s >= 20.0 {
+                break Some((t_s, at.duration_since(r).as_secs_f64()));
+            }
+        }
+    };
+    let _ = child.kill();
+    let _ = child.wait();
+    let (t_s, wall_s) = found.unwrap_or_else(|| panic!("no phase at 20 s: {seen:#?}"));
+    assert!(
+        t_s / wall_s.max(1e-3) > 5.0,
+        "{t_s} s of station time in {wall_s} s"
+    );
+    assert!(
+        !seen.iter().any(|l| l.contains("loop_stalled")),
+        "{seen:#?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,68 +1,30 @@
-//! The `rheod` binary: `run` (the stations on a CAN interface), `demo`,
-//! `decode`, `analyze` and `model`.
+//! The `rheod` binary: parses the command line with [`rheod::cli`] (clap)
+//! and runs the subcommand: `run` (the stations on a CAN interface),
+//! `check-config`, `demo`, `decode`, `calibrate`, `analyze`, `model`,
+//! `completions` and `man`.
 
+use clap::Parser;
 use rheod::analyze;
+use rheod::cli::{self, Cli, Command};
+#[cfg(feature = "sim")]
 use rheod::demo::{self, DemoOptions};
 use rheod::run::{receive_filters, RunConfig, RunOptions};
 use std::io::Write;
+use std::path::Path;
 use std::process::ExitCode;
 use transport::SocketCan;
-
-const USAGE: &str = "\
-usage:
-  rheod run [--config FILE] [--replay [--replay-lead SECONDS]]
-      Run the stations of FILE (default /etc/rheod/rheod.toml) on its CAN interface until
-      SIGINT or SIGTERM, which put every station in its safe state. One JSON line per
-      measurement, fault, phase change and bus state. deploy/rheod-sim.toml runs against
-      device-sim on vcan0. --replay starts the stations' clock at the first frame on the
-      bus, for a recording replayed with canplayer (cut at the original run's first frame);
-      --replay-lead is how long after the original's clock zero (its ready line's
-      epoch_unix_s) that first frame was recorded. A replay's records go to stdout only
-      (not into the store, HTTP or WITS0).
-  rheod check-config [FILE]
-      Check a config (default /etc/rheod/rheod.toml): every problem with its key path.
-  rheod demo --http ADDR [--data-dir DIR] [--config FILE] [--scene NAME] [--helical-scene NAME]
-      The service against the simulated rig on an in-process bus (no CAN needed): the
-      same loop, store and endpoints as rheod run. Default config deploy/rheod-sim.toml
-      (built in), data in $TMPDIR/rheod-demo, scenes quick-oil and quick-helical.
-  rheod decode --input LOG|-
-      Decode a candump log (candump -l format; - reads stdin) with the DBC's names: one
-      JSON line per frame of slot 0 with every signal's physical value, line by line. A bad
-      line is reported on stderr by its number and skipped; exit status 0 when every line
-      decoded, 1 when some line was bad (the others decoded), 2 when LOG cannot be read.
-  rheod demo --scene NAME|FILE [--cycles N] [--speed X] [--seed S] [--stations N] [--stagger SECONDS] [--data-dir DIR]
-      Run a Marsh-funnel station against the simulated rig; one JSON line per finished cycle.
-      With --data-dir the stations use their calibration files there (rheod calibrate).
-      --speed 0 runs as fast as possible, 1 in real time (0 or 0.001 to 1e6). Built-in scenes: water, oil,
-      mud-power-law, mud-herschel-bulkley, mud-gas, mud-suspension.
-  rheod calibrate --scene NAME|FILE --data-dir DIR [--fluid water|oil] [--cycles N] [--seed S] [--oil-viscosity PA_S]
-  rheod calibrate --config FILE --station NAME [--fluid water|oil] [--cycles N] [--data-dir DIR] [--oil-viscosity PA_S]
-      Run one Marsh station on a reference fluid (water at its measured or configured
-      temperature, or a certified oil: calibration.oil_viscosity_pa_s or --oil-viscosity)
-      until N calibration cycles are in (default calibration.cycles), fit the tube's
-      effective diameter and entrance coefficient, write DIR/calibration/NAME.json (DIR:
-      the config's data_dir) and print the result; exit 0, else an error and 2. --scene
-      runs against the simulated rig in-process (as rheod demo; the station is marsh-1);
-      --config on the CAN interface of FILE (not while rheod run drives that station: use
-      POST /stations/NAME/calibrate there).
-  rheod analyze poiseuille --diameter D --length L [--density RHO] --input FILE.csv
-      Re-analyse recorded steps (CSV columns flow_m3_s,dp_pa[,flow_sem_m3_s,dp_sem_pa]).
-  rheod analyze helical --height H --width W --length L [--second-length L2] [--density RHO] --input FILE.csv
-      Fit the flow curve to helical-channel points (CSV columns flow_m3_s,dp_pa[,dp2_pa],
-      optionally with standard errors flow_sem_m3_s,dp_sem_pa[,dp2_sem_pa,dp_dp2_cov_pa2]).
-  rheod model helical --height H --width W --n N --consistency M --gradient G [--yield-stress PA]
-      Flow of a power-law (or, with --yield-stress, Herschel–Bulkley) fluid through a
-      rectangular channel (a sizing tool).
-";
 
 fn main() -> ExitCode {
     // RUST_LOG: a level or target=level pairs (warn,rheod=debug); default warn.
     transport::init_logging();
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.first().map(String::as_str) == Some("decode") {
-        return decode_main(&args[1..]);
-    }
-    match run(&args) {
+    // Usage errors: a message naming the option on stderr, exit 2; --help
+    // and --version: stdout, exit 0.
+    let result = match Cli::parse().command {
+        // Its exit status has three values (see decode_main).
+        Command::Decode(a) => return decode_main(&a),
+        command => run(command),
+    };
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("rheod: {e}");
@@ -78,18 +40,12 @@ const DECODE_LINE_MAX: usize = 4096;
 /// `rheod decode --input LOG|-`: exit 0 when every line decoded, 1 when some
 /// line was bad (each reported on stderr by number, the rest decoded), 2
 /// when the input could not be read or the output written.
-fn decode_main(args: &[String]) -> ExitCode {
+fn decode_main(a: &cli::DecodeArgs) -> ExitCode {
     let fail = |e: String| {
         eprintln!("rheod: {e}");
         ExitCode::from(2)
     };
-    let f = match Flags::parse(args, &["--input"]) {
-        Ok(f) => f,
-        Err(e) => return fail(e),
-    };
-    let Some(path) = f.get("--input") else {
-        return fail("decode needs --input LOG (- for stdin)".into());
-    };
+    let path = a.input.as_str();
     let input: Box<dyn std::io::Read> = if path == "-" {
         Box::new(std::io::stdin().lock())
     } else {
@@ -190,45 +146,6 @@ fn decode_stream(
     Ok(bad)
 }
 
-struct Flags {
-    pairs: Vec<(String, String)>,
-}
-
-impl Flags {
-    fn parse(args: &[String], known: &[&str]) -> Result<Flags, String> {
-        let mut pairs = Vec::new();
-        let mut it = args.iter();
-        while let Some(a) = it.next() {
-            if a == "-h" || a == "--help" {
-                return Err(USAGE.trim_end().to_string());
-            }
-            if !known.contains(&a.as_str()) {
-                return Err(format!("unknown argument {a:?}\n{USAGE}"));
-            }
-            let v = it.next().ok_or(format!("{a} needs a value"))?;
-            pairs.push((a.clone(), v.clone()));
-        }
-        Ok(Flags { pairs })
-    }
-
-    fn get(&self, name: &str) -> Option<&str> {
-        self.pairs
-            .iter()
-            .rev()
-            .find(|(k, _)| k == name)
-            .map(|(_, v)| v.as_str())
-    }
-
-    fn num<T: std::str::FromStr>(&self, name: &str) -> Result<Option<T>, String> {
-        self.get(name)
-            .map(|v| {
-                v.parse::<T>()
-                    .map_err(|_| format!("{name}: {v:?} is not a valid number"))
-            })
-            .transpose()
-    }
-}
-
 /// The wall clock as RFC 3339 UTC (the shell's timestamp of a calibration).
 fn now_utc() -> String {
     rheod::service::http::utc(rheod::service::sink::unix_now_s())
@@ -258,54 +175,52 @@ impl rheod::run::Sink for CalibrationSink {
 }
 
 /// `rheod calibrate`.
-fn calibrate(args: &[String]) -> Result<(), String> {
-    use rheo_core::calibration::ReferenceFluid;
-    let f = Flags::parse(
-        args,
-        &[
-            "--scene",
-            "--config",
-            "--station",
-            "--fluid",
-            "--cycles",
-            "--seed",
-            "--data-dir",
-            "--oil-viscosity",
-        ],
-    )?;
-    let fluid = match f.get("--fluid") {
-        None => None,
-        Some(v) => Some(
-            ReferenceFluid::parse(v).ok_or(format!("--fluid must be water or oil, got {v:?}"))?,
-        ),
-    };
-    let cycles: Option<u32> = f.num("--cycles")?;
-    let oil: Option<f64> = f.num("--oil-viscosity")?;
-    let cfg = match f.get("--config") {
-        Some(p) => Some(RunConfig::load(std::path::Path::new(p)).map_err(|e| e.to_string())?),
+fn calibrate(a: cli::CalibrateArgs) -> Result<(), String> {
+    let cli::CalibrateArgs {
+        fluid,
+        cycles,
+        oil_viscosity: oil,
+        ..
+    } = a;
+    let cfg = match &a.config {
+        Some(p) => Some(RunConfig::load(p).map_err(|e| e.to_string())?),
         None => None,
     };
-    let data_dir = match (f.get("--data-dir"), &cfg) {
-        (Some(d), _) => std::path::PathBuf::from(d),
+    let data_dir = match (&a.data_dir, &cfg) {
+        (Some(d), _) => d.clone(),
         (None, Some(c)) => c.data_dir(),
-        (None, None) => return Err(format!("calibrate --scene needs --data-dir\n{USAGE}")),
+        (None, None) if a.scene.is_some() => {
+            return Err("calibrate --scene needs --data-dir DIR".into())
+        }
+        (None, None) => return Err("calibrate needs --scene or --config".into()),
     };
-    let (cal, path) = if let Some(scene) = f.get("--scene") {
+    let (cal, path) = if let Some(scene) = &a.scene {
+        #[cfg(not(feature = "sim"))]
+        {
+            let _ = scene;
+            return Err(
+                "calibrate --scene: this rheod was built without the simulator (feature sim); use --config"
+                    .into(),
+            );
+        }
+        #[cfg(feature = "sim")]
         let opts = rheod::calibrate::SceneCalibration {
-            scene: scene.to_string(),
-            seed: f.num("--seed")?,
+            scene: scene.clone(),
+            seed: a.seed,
             fluid,
             cycles,
             oil_viscosity_pa_s: oil,
             data_dir,
             at: now_utc(),
         };
+        #[cfg(feature = "sim")]
         rheod::calibrate::calibrate_scene(&opts).map_err(|e| e.to_string())?
     } else {
-        let cfg = cfg.ok_or(format!("calibrate needs --scene or --config\n{USAGE}"))?;
-        let name = f
-            .get("--station")
-            .ok_or(format!("calibrate --config needs --station\n{USAGE}"))?;
+        let cfg = cfg.ok_or("calibrate needs --scene or --config")?;
+        let name = a
+            .station
+            .as_deref()
+            .ok_or("calibrate --config needs --station NAME")?;
         let station_cfg = cfg
             .marsh
             .iter()
@@ -390,6 +305,7 @@ fn environment_check(origin: &str, cfg: &RunConfig) -> Result<(), String> {
 }
 
 /// The config `rheod demo --http` runs when not given one.
+#[cfg(feature = "sim")]
 const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
 
 /// `rheod demo --http ADDR`: the service — the same loop, store and
@@ -427,18 +343,28 @@ fn stations_and_runtime(
     Ok((set, rt))
 }
 
-fn service_demo(f: &Flags) -> Result<(), String> {
-    let mut cfg = match f.get("--config") {
-        Some(p) => RunConfig::load(std::path::Path::new(p)).map_err(|e| e.to_string())?,
+#[cfg(feature = "sim")]
+fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
+    let speed = a.speed.unwrap_or(1.0);
+    if let Some(e) = demo::http_speed_problem(speed) {
+        return Err(e);
+    }
+    let mut cfg = match &a.config {
+        Some(p) => RunConfig::load(p).map_err(|e| e.to_string())?,
         None => RunConfig::parse(DEMO_CONFIG).map_err(|e| e.to_string())?,
     };
-    cfg.http.bind = f.get("--http").unwrap_or("127.0.0.1:8080").to_string();
+    cfg.http.bind = http.to_string();
     cfg.data_dir = Some(
-        f.get("--data-dir")
-            .map_or_else(|| std::env::temp_dir().join("rheod-demo"), Into::into),
+        a.data_dir
+            .clone()
+            .unwrap_or_else(|| std::env::temp_dir().join("rheod-demo")),
     );
     // The command line's values pass the same validator as the file's.
-    let origin = f.get("--config").unwrap_or("the built-in demo config");
+    let origin = a.config.as_ref().map_or_else(
+        || "the built-in demo config".to_string(),
+        |p| p.display().to_string(),
+    );
+    let origin = origin.as_str();
     let mut problems = rheod::service::check::problems(&cfg);
     if problems.is_empty() {
         problems = rheod::service::check::environment_problems(&cfg);
@@ -447,8 +373,8 @@ fn service_demo(f: &Flags) -> Result<(), String> {
         return Err(problems_message(origin, &problems));
     }
     let marsh_scene =
-        demo::load_scene(f.get("--scene").unwrap_or("quick-oil")).map_err(|e| e.to_string())?;
-    let helical_scene = demo::load_scene(f.get("--helical-scene").unwrap_or("quick-helical"))
+        demo::load_scene(a.scene.as_deref().unwrap_or("quick-oil")).map_err(|e| e.to_string())?;
+    let helical_scene = demo::load_scene(a.helical_scene.as_deref().unwrap_or("quick-helical"))
         .map_err(|e| e.to_string())?;
     // Each station kind needs its own rig: a helical scene under a Marsh
     // station would answer none of its commands.
@@ -464,8 +390,21 @@ fn service_demo(f: &Flags) -> Result<(), String> {
             helical_scene.name
         ));
     }
-    let (set, rt) = stations_and_runtime(&cfg)?;
+    let (set, mut rt) = stations_and_runtime(&cfg)?;
+    if speed != 1.0 {
+        // The loop's, the service's and the simulator's timers all run on
+        // tokio's clock: paused, and moved on at `speed` times the wall
+        // clock by `demo::pace_clock`.
+        rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .start_paused(true)
+            .build()
+            .map_err(|e| format!("tokio runtime: {e}"))?;
+    }
     rt.block_on(async {
+        if speed != 1.0 {
+            tokio::spawn(demo::pace_clock(speed));
+        }
         let bus = transport::MemoryBus::new();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let mut plants = Vec::new();
@@ -537,22 +476,17 @@ fn service_demo(f: &Flags) -> Result<(), String> {
     })
 }
 
-fn run(args: &[String]) -> Result<(), String> {
-    match args.first().map(String::as_str) {
-        Some("run") => {
-            let replay = args.iter().any(|a| a == "--replay");
-            let rest: Vec<String> = args[1..]
-                .iter()
-                .filter(|a| *a != "--replay")
-                .cloned()
-                .collect();
-            let f = Flags::parse(&rest, &["--config", "--replay-lead"])?;
-            let lead_s: f64 = f.num("--replay-lead")?.unwrap_or(0.0);
+fn run(command: Command) -> Result<(), String> {
+    match command {
+        Command::Run(a) => {
+            let replay = a.replay;
+            let lead_s = a.replay_lead;
             if !(lead_s.is_finite() && (0.0..10.0).contains(&lead_s)) {
                 return Err("--replay-lead must be 0 to 10 seconds".into());
             }
-            let path = f.get("--config").unwrap_or("/etc/rheod/rheod.toml");
-            let cfg = RunConfig::load(std::path::Path::new(path)).map_err(|e| e.to_string())?;
+            let path = a.config.display().to_string();
+            let path = path.as_str();
+            let cfg = RunConfig::load(&a.config).map_err(|e| e.to_string())?;
             if !replay {
                 // A replay writes no store and serves no HTTP.
                 environment_check(path, &cfg)?;
@@ -603,12 +537,9 @@ fn run(args: &[String]) -> Result<(), String> {
                 Ok(())
             })
         }
-        Some("check-config") => {
-            let path = match &args[1..] {
-                [p] => p.as_str(),
-                [] => "/etc/rheod/rheod.toml",
-                _ => return Err("usage: rheod check-config [FILE]".into()),
-            };
+        Command::CheckConfig(a) => {
+            let path = a.file.display().to_string();
+            let path = path.as_str();
             let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
             // Every problem at once: the file system's too, whenever the
             // file parses.
@@ -649,43 +580,24 @@ fn run(args: &[String]) -> Result<(), String> {
                 }
             }
         }
-        Some("demo") if args.iter().any(|a| a == "--http") => {
-            let f = Flags::parse(
-                &args[1..],
-                &[
-                    "--http",
-                    "--data-dir",
-                    "--config",
-                    "--scene",
-                    "--helical-scene",
-                ],
-            )?;
-            service_demo(&f)
+        #[cfg(feature = "sim")]
+        Command::Demo(a) if a.http.is_some() => {
+            let http = a.http.clone().unwrap_or_default();
+            service_demo(&a, &http)
         }
-        Some("demo") => {
-            let f = Flags::parse(
-                &args[1..],
-                &[
-                    "--scene",
-                    "--cycles",
-                    "--speed",
-                    "--seed",
-                    "--stations",
-                    "--stagger",
-                    "--data-dir",
-                ],
-            )?;
-            let scene = f
-                .get("--scene")
-                .ok_or(format!("demo needs --scene\n{USAGE}"))?
-                .to_string();
+        #[cfg(feature = "sim")]
+        Command::Demo(a) => {
+            let scene = a
+                .scene
+                .clone()
+                .ok_or("demo needs --scene NAME|FILE (or --http ADDR)")?;
             let opts = DemoOptions {
                 scene,
-                cycles: f.num("--cycles")?.unwrap_or(3),
-                speed: f.num("--speed")?.unwrap_or(0.0),
-                seed: f.num("--seed")?,
-                stations: f.num("--stations")?.unwrap_or(1),
-                stagger_s: f.num("--stagger")?.unwrap_or(30.0),
+                cycles: a.cycles,
+                speed: a.speed.unwrap_or(0.0),
+                seed: a.seed,
+                stations: a.stations,
+                stagger_s: a.stagger,
             };
             if let Some(e) = demo::speed_problem(opts.speed) {
                 return Err(e);
@@ -704,27 +616,22 @@ fn run(args: &[String]) -> Result<(), String> {
                 ));
             }
             let stdout = std::io::stdout();
-            let data_dir = f.get("--data-dir").map(std::path::Path::new);
+            let data_dir = a.data_dir.as_deref();
             demo::run_in(&opts, data_dir, &mut stdout.lock()).map_err(|e| e.to_string())
         }
-        Some("calibrate") => calibrate(&args[1..]),
-        Some("analyze") if args.get(1).map(String::as_str) == Some("helical") => {
-            let f = Flags::parse(
-                &args[2..],
-                &[
-                    "--height",
-                    "--width",
-                    "--length",
-                    "--second-length",
-                    "--density",
-                    "--input",
-                ],
-            )?;
+        // main runs it, for its exit status of three values; here it
+        // can only say whether it failed.
+        Command::Decode(a) => match decode_main(&a) {
+            c if c == ExitCode::SUCCESS => Ok(()),
+            _ => Err(format!("{}: not every line decoded", a.input)),
+        },
+        Command::Calibrate(a) => calibrate(a),
+        Command::Analyze(cli::Analyze::Helical(a)) => {
             let channel = rheo_core::helical_fit::Channel {
-                height_m: f.num("--height")?.ok_or("--height is required (m)")?,
-                width_m: f.num("--width")?.ok_or("--width is required (m)")?,
-                length_m: f.num("--length")?.ok_or("--length is required (m)")?,
-                second_length_m: f.num("--second-length")?,
+                height_m: a.height,
+                width_m: a.width,
+                length_m: a.length,
+                second_length_m: a.second_length,
             };
             for (name, v) in [
                 ("--height", channel.height_m),
@@ -735,15 +642,10 @@ fn run(args: &[String]) -> Result<(), String> {
                     return Err(format!("{name} must be a positive number"));
                 }
             }
-            let density: Option<f64> = f.num("--density")?;
-            let path = f.get("--input").ok_or("--input is required (CSV)")?;
-            let text = std::fs::read_to_string(path).map_err(|source| {
-                analyze::AnalyzeError::Io {
-                    path: path.into(),
-                    source,
-                }
-                .to_string()
-            })?;
+            let density = a.density;
+            let path = a.input.display().to_string();
+            let path = path.as_str();
+            let text = read_input(&a.input)?;
             let points = analyze::parse_helical_csv(path, &text).map_err(|e| e.to_string())?;
             let table = rheo_core::duct::table(channel.alpha()).map_err(|e| e.to_string())?;
             let opts = rheo_core::helical_fit::FitOptions {
@@ -760,30 +662,8 @@ fn run(args: &[String]) -> Result<(), String> {
             println!("{v}");
             Ok(())
         }
-        Some("model") => {
-            if args.get(1).map(String::as_str) != Some("helical") {
-                return Err(format!("model needs the geometry: helical\n{USAGE}"));
-            }
-            let f = Flags::parse(
-                &args[2..],
-                &[
-                    "--height",
-                    "--width",
-                    "--n",
-                    "--consistency",
-                    "--gradient",
-                    "--yield-stress",
-                ],
-            )?;
-            let h: f64 = f.num("--height")?.ok_or("--height is required (m)")?;
-            let w: f64 = f.num("--width")?.ok_or("--width is required (m)")?;
-            let n: f64 = f.num("--n")?.ok_or("--n is required")?;
-            let m: f64 = f
-                .num("--consistency")?
-                .ok_or("--consistency is required (Pa·s^n)")?;
-            let g: f64 = f
-                .num("--gradient")?
-                .ok_or("--gradient is required (Pa/m)")?;
+        Command::Model(cli::Model::Helical(a)) => {
+            let (h, w, n, m, g) = (a.height, a.width, a.n, a.consistency, a.gradient);
             for (name, v) in [
                 ("--height", h),
                 ("--width", w),
@@ -795,7 +675,7 @@ fn run(args: &[String]) -> Result<(), String> {
                 }
             }
             let (short, long) = (h.min(w), h.max(w));
-            if let Some(tau) = f.num::<f64>("--yield-stress")? {
+            if let Some(tau) = a.yield_stress {
                 if !(tau.is_finite() && tau >= 0.0) {
                     return Err("--yield-stress must be 0 or a positive number (Pa)".into());
                 }
@@ -839,33 +719,39 @@ fn run(args: &[String]) -> Result<(), String> {
             println!("{out}");
             Ok(())
         }
-        Some("analyze") => {
-            if args.get(1).map(String::as_str) != Some("poiseuille") {
-                return Err(format!(
-                    "analyze needs the method: poiseuille or helical\n{USAGE}"
-                ));
-            }
-            let f = Flags::parse(
-                &args[2..],
-                &["--diameter", "--length", "--density", "--input"],
-            )?;
-            let d: f64 = f.num("--diameter")?.ok_or("--diameter is required (m)")?;
-            let l: f64 = f.num("--length")?.ok_or("--length is required (m)")?;
-            let rho: Option<f64> = f.num("--density")?;
-            let path = f.get("--input").ok_or("--input is required (CSV)")?;
-            let text = std::fs::read_to_string(path).map_err(|source| {
-                analyze::AnalyzeError::Io {
-                    path: path.into(),
-                    source,
-                }
-                .to_string()
-            })?;
+        Command::Analyze(cli::Analyze::Poiseuille(a)) => {
+            let (d, l, rho) = (a.diameter, a.length, a.density);
+            let path = a.input.display().to_string();
+            let path = path.as_str();
+            let text = read_input(&a.input)?;
             let steps = analyze::parse_csv(path, &text).map_err(|e| e.to_string())?;
             let a = analyze::poiseuille(&steps, d, l, rho).map_err(|e| e.to_string())?;
             println!("{}", serde_json::to_string(&a).map_err(|e| e.to_string())?);
             Ok(())
         }
-        Some("-h" | "--help") | None => Err(USAGE.trim_end().to_string()),
-        Some(other) => Err(format!("unknown command {other:?}\n{USAGE}")),
+        Command::Completions(a) => {
+            let stdout = std::io::stdout();
+            let mut out = stdout.lock();
+            cli::completions(a.shell, &mut out);
+            out.flush().map_err(|e| format!("writing stdout: {e}"))
+        }
+        Command::Man => {
+            let stdout = std::io::stdout();
+            let mut out = stdout.lock();
+            cli::man(&mut out)
+                .and_then(|()| out.flush())
+                .map_err(|e| format!("writing stdout: {e}"))
+        }
     }
+}
+
+/// An analysis' input file, or an error naming it.
+fn read_input(path: &Path) -> Result<String, String> {
+    std::fs::read_to_string(path).map_err(|source| {
+        analyze::AnalyzeError::Io {
+            path: path.display().to_string(),
+            source,
+        }
+        .to_string()
+    })
 }
