@@ -57,10 +57,13 @@ pub enum AnalyzeError {
 /// One CSV row: its 1-based line number and its values.
 pub type Row = (usize, Vec<Option<f64>>);
 
-/// Rows of a numeric CSV: the `required` columns must be in the header, the
-/// `optional` ones may be; each row gives `required.len() + optional.len()`
-/// values in that order (`None` for an absent optional column). Blank lines
-/// and `#` comments are skipped; errors name the 1-based line.
+/// Rows of a numeric CSV (RFC 4180, read by the `csv` crate: quoted fields
+/// with commas, doubled quotes and line breaks inside, CRLF or LF, as the
+/// daemon's own `/measurements.csv` writes them): the `required` columns
+/// must be in the header, the `optional` ones may be, other columns are
+/// ignored; each row gives `required.len() + optional.len()` values in that
+/// order (`None` for an absent optional column or an empty field of one).
+/// Blank lines and `#` comments are skipped; errors name the 1-based line.
 pub fn parse_table(
     path: &str,
     text: &str,
@@ -72,56 +75,102 @@ pub fn parse_table(
         line,
         message,
     };
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
-    let (hline, header) = lines.next().ok_or_else(|| {
-        csv_err(
-            1,
-            format!("empty file; expected a header `{}`", required.join(",")),
-        )
-    })?;
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    // The physical line a record (or an error) starts on: the csv crate's
+    // own count does not count line breaks inside quoted fields, and after
+    // a CRLF its byte offset is at the LF, so line ends there are skipped.
+    // Records come in order: the count goes on from the last one.
+    let bytes = text.as_bytes();
+    let counted = std::cell::Cell::new((0usize, 1usize));
+    let line_at = |p: Option<&csv::Position>| {
+        let Some(mut b) = p.and_then(|p| usize::try_from(p.byte()).ok()) else {
+            return counted.get().1;
+        };
+        while matches!(bytes.get(b), Some(b'\r' | b'\n')) {
+            b += 1;
+        }
+        let b = b.min(bytes.len());
+        let (from, line) = counted.get();
+        if b < from {
+            return line;
+        }
+        let line = line + bytes[from..b].iter().filter(|&&c| c == b'\n').count();
+        counted.set((b, line));
+        line
+    };
+    let line_of = |r: &csv::StringRecord| line_at(r.position());
+    let mut reader = csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .trim(csv::Trim::All)
+        .comment(Some(b'#'))
+        .from_reader(text.as_bytes());
+    // Whitespace-only lines are blank too (the csv crate skips empty ones).
+    let mut records = reader
+        .records()
+        .filter(|r| !matches!(r, Ok(r) if r.iter().all(str::is_empty)));
+    let header = match records.next() {
+        Some(Ok(h)) => h,
+        Some(Err(e)) => return Err(csv_err(line_at(e.position()), e.to_string())),
+        None => {
+            return Err(csv_err(
+                1,
+                format!("empty file; expected a header `{}`", required.join(",")),
+            ))
+        }
+    };
+    let hline = line_of(&header);
+    let cols: Vec<&str> = header.iter().collect();
     let find = |name: &str| cols.iter().position(|c| *c == name);
     let mut idx = Vec::new();
     for name in required {
         idx.push(Some(find(name).ok_or_else(|| {
             csv_err(
-                hline + 1,
-                format!("header {header:?} lacks {}", required.join(" and ")),
+                hline,
+                format!(
+                    "header {:?} lacks {}",
+                    cols.join(","),
+                    required.join(" and ")
+                ),
             )
         })?));
     }
     idx.extend(optional.iter().map(|n| find(n)));
     let mut rows = Vec::new();
-    for (i, line) in lines {
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+    for record in records {
+        let fields = record.map_err(|e| csv_err(line_at(e.position()), e.to_string()))?;
+        let line = line_of(&fields);
         if fields.len() != cols.len() {
             return Err(csv_err(
-                i + 1,
+                line,
                 format!("{} fields, header has {}", fields.len(), cols.len()),
             ));
         }
         let mut row = Vec::with_capacity(idx.len());
-        for k in &idx {
-            row.push(match k {
-                Some(k) => Some(
-                    fields[*k]
-                        .parse::<f64>()
-                        .ok()
-                        .filter(|v| v.is_finite())
-                        .ok_or_else(|| {
-                            csv_err(
-                                i + 1,
-                                format!("{:?} in column {} is not a number", fields[*k], cols[*k]),
-                            )
-                        })?,
-                ),
-                None => None,
-            });
+        for (j, k) in idx.iter().enumerate() {
+            let Some(k) = *k else {
+                row.push(None);
+                continue;
+            };
+            let field = &fields[k];
+            if field.is_empty() && j >= required.len() {
+                // An optional column's empty field: absent (the export's null).
+                row.push(None);
+                continue;
+            }
+            row.push(Some(
+                field
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| {
+                        csv_err(
+                            line,
+                            format!("{field:?} in column {} is not a number", cols[k]),
+                        )
+                    })?,
+            ));
         }
-        rows.push((i + 1, row));
+        rows.push((line, row));
     }
     Ok(rows)
 }
@@ -443,6 +492,35 @@ pub fn poiseuille(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The daemon's export format (`/measurements.csv`: RFC 4180, CRLF,
+    /// quoted fields, empty for null) with step columns beside its own:
+    /// the quoted commas, quotes and line break stay inside their fields,
+    /// the other columns are ignored, an empty optional field is absent,
+    /// and a bad row is named by the line it starts on.
+    #[test]
+    fn reads_quoted_fields_in_the_daemons_export_format() {
+        let text = "id,time_utc,station,flags,flow_m3_s,dp_pa,flow_sem_m3_s,dp_sem_pa\r\n\
+             7,1970-01-01T00:00:00.500Z,\"marsh,1\",gas_separated step_not_steady,1e-6,10000,1e-9,5\r\n\
+             8,1970-01-01T00:00:01.500Z,\"say \"\"hi\"\", 2\",\"a\r\nb\",2e-6,20000,,\r\n\
+             9,1970-01-01T00:00:02.500Z,m,,4e-6,40000,2e-9,7\r\n";
+        let steps = parse_csv("export.csv", text).unwrap();
+        assert_eq!(steps.len(), 3);
+        assert_eq!((steps[0].flow_m3_s, steps[0].dp_pa), (1e-6, 10000.0));
+        assert_eq!((steps[0].flow_sem_m3_s, steps[0].dp_sem_pa), (1e-9, 5.0));
+        assert_eq!((steps[1].flow_m3_s, steps[1].dp_pa), (2e-6, 20000.0));
+        assert_eq!((steps[1].flow_sem_m3_s, steps[1].dp_sem_pa), (0.0, 0.0));
+        assert_eq!(steps[2].dp_sem_pa, 7.0);
+        // Row 9 starts on line 5 (row 8's quoted field holds a line break).
+        let bad = text.replace("40000", "4O000");
+        let e = parse_csv("export.csv", &bad).unwrap_err().to_string();
+        assert!(
+            e.contains("export.csv line 5") && e.contains("dp_pa"),
+            "{e}"
+        );
+        let rows = parse_table("t", "a,\"b\"\n\"1,5\",2\n", &["b"], &["a"]).unwrap_err();
+        assert!(rows.to_string().contains("\"1,5\" in column a"), "{rows}");
+    }
 
     #[test]
     fn helical_csv_takes_standard_errors_or_none() {
