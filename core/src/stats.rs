@@ -9,10 +9,21 @@
 
 use statrs::distribution::{ChiSquared, ContinuousCDF, FisherSnedecor, Normal, StudentsT};
 
-/// Student's t quantile `t_p(dof)` (statrs: the inverse of the regularised
-/// incomplete beta function, exact to ~1e-12 at every degree of freedom,
-/// fractional ones included). `NaN` for `p` outside (0, 1) or `dof` ≤ 0.
+/// Student's t quantile `t_p(dof)`: the closed forms at one and two degrees
+/// of freedom, else statrs (the inverse of the regularised incomplete beta
+/// function, to ~1e-11 relative at every degree of freedom, fractional ones
+/// included). `NaN` for `p` outside (0, 1) or `dof` ≤ 0.
 pub fn student_t_quantile(p: f64, dof: f64) -> f64 {
+    // One and two degrees of freedom have closed forms, exact to rounding
+    // (statrs's inverse is ~1e-11 off there).
+    if p > 0.0 && p < 1.0 {
+        if dof == 1.0 {
+            return (std::f64::consts::PI * (p - 0.5)).tan();
+        }
+        if dof == 2.0 {
+            return (2.0 * p - 1.0) / (2.0 * p * (1.0 - p)).sqrt();
+        }
+    }
     match StudentsT::new(0.0, 1.0, dof) {
         Ok(t) if p > 0.0 && p < 1.0 => t.inverse_cdf(p),
         _ => f64::NAN,
