@@ -165,9 +165,9 @@ pub struct DecodeArgs {
 /// station on the CAN bus).
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
-    /// Calibrate against the simulated rig of this scene (needs --data-dir;
-    /// the binary's feature `sim`).
-    #[arg(long, value_name = "NAME|FILE", conflicts_with_all = ["config", "station"])]
+    /// Calibrate against the simulated rig of this scene (needs --data-dir,
+    /// or --config for its data_dir; the binary's feature `sim`).
+    #[arg(long, value_name = "NAME|FILE", conflicts_with = "station")]
     pub scene: Option<String>,
     /// Calibrate a station of this config on its CAN interface.
     #[arg(long, value_name = "FILE")]
