@@ -1,5 +1,7 @@
 //! `rheod`: the shell and the service around the `rheo-core` stations.
 //!
+//! - [`cli`]: the command line's definition (clap), shared by the binary,
+//!   its completions and its man page;
 //! - [`config`]: the run configuration (the types, the parse and the pure
 //!   validator are `rheo_core::config`'s; this reads the file and
 //!   `$STATE_DIRECTORY`), which [`run`] and [`service`] both import and
@@ -20,6 +22,7 @@ pub mod analyze;
 #[cfg(feature = "sim")]
 pub mod calibrate;
 pub mod calibration_file;
+pub mod cli;
 pub mod config;
 #[cfg(feature = "sim")]
 pub mod demo;
