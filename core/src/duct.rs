@@ -551,6 +551,53 @@ fn from_unit(x: f64) -> f64 {
     (0.5 * (a + b) + 0.5 * (b - a) * x).exp()
 }
 
+/// `n` at the table's Chebyshev nodes `x_j = cos(π (j + ½)/K)` in `ln n`
+/// (largest `n` first).
+pub fn table_node_n() -> [f64; TABLE_NODES] {
+    std::array::from_fn(|j| from_unit((PI * (j as f64 + 0.5) / TABLE_NODES as f64).cos()))
+}
+
+/// `(ln(F/F_slot), relative error estimate)` at each of the table's nodes
+/// ([`table_node_n`]) for aspect ratio `alpha`, by the solver.
+pub fn node_values(alpha: f64, opts: SolverOptions) -> Result<Vec<(f64, f64)>, DuctError> {
+    check_range(1.0, alpha)?;
+    let k = TABLE_NODES;
+    let ns = table_node_n();
+    // The nodes are independent but for warm starts: two threads (the
+    // machine has two cores) each take a run of neighbouring nodes, the
+    // slow small-n nodes split between them.
+    let node = |n: f64, warm: Option<&[f64]>| -> Result<(f64, f64, Vec<f64>), DuctError> {
+        let (est, base) = adaptive_flux(n, alpha, opts, warm)?;
+        Ok(((est.flux / slot_flux(n, alpha)).ln(), est.rel_error, base))
+    };
+    let run = |js: Vec<usize>| -> Result<Vec<(usize, f64, f64)>, DuctError> {
+        let mut warm: Option<Vec<f64>> = None;
+        let mut out = Vec::with_capacity(js.len());
+        for j in js {
+            let (v, e, base) = node(ns[j], warm.as_deref())?;
+            out.push((j, v, e));
+            warm = Some(base);
+        }
+        Ok(out)
+    };
+    // Interleave the lowest nodes between the threads; each runs from
+    // large n down so its warm starts follow.
+    let (even, odd): (Vec<usize>, Vec<usize>) = (0..k).partition(|j| j % 2 == 0);
+    let results = std::thread::scope(|scope| {
+        let h = scope.spawn(|| run(odd));
+        let a = run(even);
+        let b = h
+            .join()
+            .unwrap_or_else(|_| Err(DuctError::Linear("table worker panicked".into())));
+        (a, b)
+    });
+    let mut values = vec![(0.0, 0.0); k];
+    for (j, v, e) in results.0?.into_iter().chain(results.1?) {
+        values[j] = (v, e);
+    }
+    Ok(values)
+}
+
 impl FluxTable {
     /// Build the table for aspect ratio `alpha` (`h/b ≤ 1`).
     pub fn build(alpha: f64) -> Result<FluxTable, DuctError> {
@@ -559,48 +606,19 @@ impl FluxTable {
 
     /// Build with given solver options.
     pub fn build_with(alpha: f64, opts: SolverOptions) -> Result<FluxTable, DuctError> {
-        check_range(1.0, alpha)?;
+        let nodes = node_values(alpha, opts)?;
+        let node_error = nodes.iter().fold(0.0f64, |m, &(_, e)| m.max(e));
+        let values: [f64; TABLE_NODES] = std::array::from_fn(|j| nodes[j].0);
+        Ok(Self::from_node_values(alpha, &values, node_error))
+    }
+
+    /// The table from `ln(F/F_slot)` at its Chebyshev nodes in `ln n`
+    /// ([`node_values`]'s order), however they were obtained: solved here,
+    /// or interpolated across `α` from the shipped surface
+    /// ([`crate::duct_surface`]). `node_error` is the largest relative error
+    /// of those values.
+    pub fn from_node_values(alpha: f64, values: &[f64; TABLE_NODES], node_error: f64) -> FluxTable {
         let k = TABLE_NODES;
-        // Chebyshev nodes x_j = cos(π (j + ½)/K) in ln n, solved from n = 2 downwards
-        // so each warm-starts the next.
-        let xs: Vec<f64> = (0..k)
-            .map(|j| (PI * (j as f64 + 0.5) / k as f64).cos())
-            .collect();
-        // The nodes are independent but for warm starts: two threads (the
-        // machine has two cores) each take a run of neighbouring nodes, the
-        // slow small-n nodes split between them.
-        let node = |x: f64, warm: Option<&[f64]>| -> Result<(f64, f64, Vec<f64>), DuctError> {
-            let n = from_unit(x);
-            let (est, base) = adaptive_flux(n, alpha, opts, warm)?;
-            Ok(((est.flux / slot_flux(n, alpha)).ln(), est.rel_error, base))
-        };
-        let run = |js: Vec<usize>| -> Result<Vec<(usize, f64, f64)>, DuctError> {
-            let mut warm: Option<Vec<f64>> = None;
-            let mut out = Vec::with_capacity(js.len());
-            for j in js {
-                let (v, e, base) = node(xs[j], warm.as_deref())?;
-                out.push((j, v, e));
-                warm = Some(base);
-            }
-            Ok(out)
-        };
-        // Interleave the lowest nodes between the threads; each runs from
-        // large n down so its warm starts follow.
-        let (even, odd): (Vec<usize>, Vec<usize>) = (0..k).partition(|j| j % 2 == 0);
-        let results = std::thread::scope(|scope| {
-            let h = scope.spawn(|| run(odd));
-            let a = run(even);
-            let b = h
-                .join()
-                .unwrap_or_else(|_| Err(DuctError::Linear("table worker panicked".into())));
-            (a, b)
-        });
-        let mut values = vec![0.0; k];
-        let mut node_error: f64 = 0.0;
-        for (j, v, e) in results.0?.into_iter().chain(results.1?) {
-            values[j] = v;
-            node_error = node_error.max(e);
-        }
         // Chebyshev coefficients c_m = (2/K) Σ_j v_j T_m(x_j).
         let coeffs: Vec<f64> = (0..k)
             .map(|m| {
@@ -611,12 +629,12 @@ impl FluxTable {
             })
             .collect();
         let tail = coeffs[k - 2].abs().max(coeffs[k - 1].abs());
-        Ok(FluxTable {
+        FluxTable {
             alpha,
             coeffs,
             node_error,
             tail,
-        })
+        }
     }
 
     /// The aspect ratio.
@@ -659,8 +677,9 @@ impl FluxTable {
     }
 }
 
-/// The table for `alpha`, built on first use and shared afterwards (one per
-/// aspect ratio for the life of the process).
+/// The table for `alpha`, from the shipped surface
+/// ([`crate::duct_surface::power_law`]: no solve) on first use and shared
+/// afterwards (one per aspect ratio for the life of the process).
 pub fn table(alpha: f64) -> Result<std::sync::Arc<FluxTable>, DuctError> {
     use std::sync::{Arc, Mutex, OnceLock};
     static TABLES: OnceLock<Mutex<Vec<Arc<FluxTable>>>> = OnceLock::new();
@@ -673,7 +692,7 @@ pub fn table(alpha: f64) -> Result<std::sync::Arc<FluxTable>, DuctError> {
         return Ok(t);
     }
     // Built outside the lock: two threads may build the same table once each.
-    let t = Arc::new(FluxTable::build(alpha)?);
+    let t = Arc::new(crate::duct_surface::power_law(alpha)?);
     if let Ok(mut v) = tables.lock() {
         v.push(t.clone());
     }

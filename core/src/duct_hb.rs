@@ -750,9 +750,10 @@ fn flux_unchecked(
     Ok((est, base_warm))
 }
 
-/// Options of the node solves of [`HbFluxTable`]: the yield numbers up to
+/// Options of the node solves of [`HbFluxTable`] (and of the shipped
+/// surface, [`crate::duct_surface`]): the yield numbers up to
 /// `0.6 Y_c` need 16–24 cells across the coarse grid for `1e-4`.
-fn table_options() -> HbSolverOptions {
+pub fn table_solver_options() -> HbSolverOptions {
     HbSolverOptions {
         coarse_cells: 10,
         max_coarse_cells: 22,
@@ -813,70 +814,104 @@ fn cheb_values<const K: usize>(x: f64) -> ([f64; K], [f64; K]) {
     (t, d)
 }
 
+/// `(n, Y/Y_c)` at the table's tensor Chebyshev nodes, `[i * Ky + j]` for
+/// `n` node `i` (in `ln n`) and `Y` node `j`.
+pub fn table_nodes() -> [(f64, f64); TABLE_NODES_N * TABLE_NODES_Y] {
+    let (xs, us) = (cheb_nodes(TABLE_NODES_N), cheb_nodes(TABLE_NODES_Y));
+    std::array::from_fn(|k| {
+        let (i, j) = (k / TABLE_NODES_Y, k % TABLE_NODES_Y);
+        (
+            n_from_unit(xs[i]),
+            0.5 * TABLE_YIELD_FRACTION * (us[j] + 1.0),
+        )
+    })
+}
+
+/// `(L, relative error estimate)` at each of the table's nodes
+/// ([`table_nodes`]' order) for aspect ratio `alpha`, by the solver, where
+/// `L = ln(F/F_slot) − (1 + 1/n) ln(1 − Y/Y_c)`.
+pub fn node_values(alpha: f64, opts: HbSolverOptions) -> Result<Vec<(f64, f64)>, DuctHbError> {
+    check("alpha", alpha, ALPHA_MIN, ALPHA_MAX)?;
+    let (kn, ky) = (TABLE_NODES_N, TABLE_NODES_Y);
+    let critical = critical_yield_number(alpha);
+    let nodes = table_nodes();
+    // One n per run of Y nodes, from Y = 0 upwards, each warm-starting
+    // the next; two threads (the machine has two cores) take alternate n.
+    let run = |is: Vec<usize>| -> Result<Vec<(usize, f64, f64)>, DuctHbError> {
+        let mut out = Vec::with_capacity(is.len() * ky);
+        for i in is {
+            let mut warm: Option<Vec<f64>> = None;
+            // The grid scatter grows with Y: each node's search for two
+            // agreeing families starts at the pair its lower-Y
+            // neighbour ended on (the estimate is the same test).
+            let mut start = opts.coarse_cells;
+            for j in (0..ky).rev() {
+                let (n, t) = nodes[i * ky + j];
+                let case = Case {
+                    n,
+                    alpha,
+                    yield_number: t * critical,
+                };
+                let node_opts = HbSolverOptions {
+                    coarse_cells: start,
+                    ..opts
+                };
+                let (est, base, cells) = adaptive_flux(case, node_opts, warm.as_deref())?;
+                start = cells;
+                let value =
+                    (est.flux / slot_flux(n, alpha)).ln() - (1.0 + 1.0 / n) * (1.0 - t).ln();
+                out.push((i * ky + j, value, est.rel_error));
+                warm = Some(base);
+            }
+        }
+        Ok(out)
+    };
+    // Alternate n between the threads; the small-n nodes (largest
+    // plugs, slowest) are then split evenly.
+    let (even, odd): (Vec<usize>, Vec<usize>) = (0..kn).partition(|i| i % 2 == 0);
+    let results = std::thread::scope(|scope| {
+        let h = scope.spawn(|| run(odd));
+        let a = run(even);
+        let b = h
+            .join()
+            .unwrap_or_else(|_| Err(DuctHbError::Linear("table worker panicked".into())));
+        (a, b)
+    });
+    let mut values = vec![(0.0, 0.0); kn * ky];
+    for (k, v, e) in results.0?.into_iter().chain(results.1?) {
+        values[k] = (v, e);
+    }
+    Ok(values)
+}
+
 impl HbFluxTable {
     /// Build the table for aspect ratio `alpha` (`h/b ≤ 1`). Refuses (the
     /// node's error) if any node solve misses `1e-4`.
     pub fn build(alpha: f64) -> Result<HbFluxTable, DuctHbError> {
-        Self::build_with(alpha, table_options())
+        Self::build_with(alpha, table_solver_options())
     }
 
     /// Build with given node-solve options (a looser tolerance makes a
     /// cheap table for tests; the default is [`HbFluxTable::build`]'s).
     pub fn build_with(alpha: f64, opts: HbSolverOptions) -> Result<HbFluxTable, DuctHbError> {
-        check("alpha", alpha, ALPHA_MIN, ALPHA_MAX)?;
+        let nodes = node_values(alpha, opts)?;
+        let node_error = nodes.iter().fold(0.0f64, |m, &(_, e)| m.max(e));
+        let values: [f64; TABLE_NODES_N * TABLE_NODES_Y] = std::array::from_fn(|k| nodes[k].0);
+        Ok(Self::from_node_values(alpha, &values, node_error))
+    }
+
+    /// The table from `L` at its tensor Chebyshev nodes (`values[i * Ky + j]`
+    /// at `n` node `i` and `Y` node `j`, [`node_values`]'s order), however
+    /// they were obtained: solved here, or interpolated across `α` from the
+    /// shipped surface ([`crate::duct_surface`]). `node_error` is the largest
+    /// relative error of those values.
+    pub fn from_node_values(
+        alpha: f64,
+        values: &[f64; TABLE_NODES_N * TABLE_NODES_Y],
+        node_error: f64,
+    ) -> HbFluxTable {
         let (kn, ky) = (TABLE_NODES_N, TABLE_NODES_Y);
         let critical = critical_yield_number(alpha);
-        let xs = cheb_nodes(kn);
-        let us = cheb_nodes(ky);
-        // One n per run of Y nodes, from Y = 0 upwards, each warm-starting
-        // the next; two threads (the machine has two cores) take alternate n.
-        let run = |is: Vec<usize>| -> Result<Vec<(usize, usize, f64, f64)>, DuctHbError> {
-            let mut out = Vec::with_capacity(is.len() * ky);
-            for i in is {
-                let n = n_from_unit(xs[i]);
-                let mut warm: Option<Vec<f64>> = None;
-                // The grid scatter grows with Y: each node's search for two
-                // agreeing families starts at the pair its lower-Y
-                // neighbour ended on (the estimate is the same test).
-                let mut start = opts.coarse_cells;
-                for j in (0..ky).rev() {
-                    let t = 0.5 * TABLE_YIELD_FRACTION * (us[j] + 1.0);
-                    let case = Case {
-                        n,
-                        alpha,
-                        yield_number: t * critical,
-                    };
-                    let node_opts = HbSolverOptions {
-                        coarse_cells: start,
-                        ..opts
-                    };
-                    let (est, base, cells) = adaptive_flux(case, node_opts, warm.as_deref())?;
-                    start = cells;
-                    let value =
-                        (est.flux / slot_flux(n, alpha)).ln() - (1.0 + 1.0 / n) * (1.0 - t).ln();
-                    out.push((i, j, value, est.rel_error));
-                    warm = Some(base);
-                }
-            }
-            Ok(out)
-        };
-        // Alternate n between the threads; the small-n nodes (largest
-        // plugs, slowest) are then split evenly.
-        let (even, odd): (Vec<usize>, Vec<usize>) = (0..kn).partition(|i| i % 2 == 0);
-        let results = std::thread::scope(|scope| {
-            let h = scope.spawn(|| run(odd));
-            let a = run(even);
-            let b = h
-                .join()
-                .unwrap_or_else(|_| Err(DuctHbError::Linear("table worker panicked".into())));
-            (a, b)
-        });
-        let mut values = vec![0.0; kn * ky];
-        let mut node_error: f64 = 0.0;
-        for (i, j, v, e) in results.0?.into_iter().chain(results.1?) {
-            values[i * ky + j] = v;
-            node_error = node_error.max(e);
-        }
         // c_ab = (2/Kn)(2/Ky) Σ_ij v_ij T_a(x_i) T_b(u_j), halved at a = 0, b = 0.
         let mut coeffs = vec![0.0; kn * ky];
         for a in 0..kn {
@@ -900,13 +935,13 @@ impl HbFluxTable {
         for b in 0..ky {
             tail = tail.max(coeffs[(kn - 1) * ky + b].abs());
         }
-        Ok(HbFluxTable {
+        HbFluxTable {
             alpha,
             critical,
             coeffs,
             node_error,
             tail,
-        })
+        }
     }
 
     /// The aspect ratio.
@@ -1005,13 +1040,12 @@ impl HbFluxTable {
     }
 }
 
-/// The table for `alpha`, built on first use and shared afterwards (one per
-/// aspect ratio for the life of the process). Unlike [`crate::duct::table`]
-/// a second caller for the same `alpha` waits for the first one's build
-/// instead of starting its own: the build takes 4–93 s of both cores (37 s
-/// at the default `α = 0.25`), and
-/// parallel tests (or several stations) must not multiply it. A failed build
-/// is remembered too (the build is deterministic; retrying gives the same).
+/// The table for `alpha`, from the shipped surface
+/// ([`crate::duct_surface::herschel_bulkley`]: no solve, where a build by
+/// the solver takes 4–93 s of both cores) on first use and shared
+/// afterwards (one per aspect ratio for the life of the process). A second
+/// caller for the same `alpha` waits for the first one's instead of making
+/// its own, and a failure is remembered (the result is deterministic).
 pub fn table(alpha: f64) -> Result<std::sync::Arc<HbFluxTable>, DuctHbError> {
     use std::sync::{Arc, Mutex, OnceLock};
     type Slot = Arc<OnceLock<Result<Arc<HbFluxTable>, DuctHbError>>>;
@@ -1033,7 +1067,7 @@ pub fn table(alpha: f64) -> Result<std::sync::Arc<HbFluxTable>, DuctHbError> {
     };
     // Built outside the vector's lock: tables for other aspect ratios are
     // not held up; callers for this one block in `get_or_init`.
-    slot.get_or_init(|| HbFluxTable::build(alpha).map(Arc::new))
+    slot.get_or_init(|| crate::duct_surface::herschel_bulkley(alpha).map(Arc::new))
         .clone()
 }
 
@@ -1284,24 +1318,28 @@ mod tests {
     }
 
     /// The helical station's default channel, 2 × 8 mm (`α = 0.25`): the
-    /// table builds with every node within `1e-4` (before the retry with
+    /// table the stations get (from the shipped surface, which the solver
+    /// made with every node there within `1e-4`; before the retry with
     /// finer grids a node at `n ≈ 1.17`, `Y = 0.51 Y_c` missed it at
-    /// 3.4e-4 and the table was refused), and matches fresh solves off the
-    /// nodes, among them the hard corner of large `n` and `Y`. The slowest
-    /// test here (about a minute at opt-level 1 on 2 cores), so one test.
+    /// 3.4e-4 and the table was refused) matches fresh solves off the
+    /// nodes, among them the hard corner of large `n` and `Y`, within its
+    /// stated bound and within 1e-4.
     #[test]
-    fn default_aspect_ratio_table_builds_and_matches_fresh_solves() {
+    fn default_aspect_ratio_table_matches_fresh_solves() {
         let alpha = 0.25;
         let table = table(alpha).unwrap();
+        let bound = crate::duct_surface::hb_error_bound(&table);
         eprintln!(
-            "α = {alpha}: node error {:.2e}, tail {:.1e}",
+            "α = {alpha}: node error {:.2e}, tail {:.1e}, bound {bound:.1e}",
             table.node_error, table.tail
         );
-        assert!(table.node_error <= 1e-4, "{}", table.node_error);
         assert!(table.tail < 1e-4, "{}", table.tail);
         let worst =
             worst_against_solves(&table, &[(0.33, 0.45), (0.6, 0.2), (0.9, 0.4), (1.1, 0.55)]);
-        assert!(worst < 1e-4, "worst relative difference {worst:.1e}");
+        assert!(
+            worst < 1e-4 && worst < bound,
+            "worst relative difference {worst:.1e}, bound {bound:.1e}"
+        );
     }
 
     /// The table against fresh solves at `(n, Y/Y_c)` points: the largest
@@ -1312,7 +1350,7 @@ mod tests {
         let mut worst: f64 = 0.0;
         for &(n, r) in points {
             let y = r * yc;
-            let e = flux_hb(n, alpha, y, table_options()).unwrap();
+            let e = flux_hb(n, alpha, y, table_solver_options()).unwrap();
             let got = table.flux(n, y).unwrap();
             let err = (got / e.flux - 1.0).abs();
             worst = worst.max(err);

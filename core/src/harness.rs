@@ -80,8 +80,7 @@ impl Harness {
     /// Build the yield-stress tables the helical stations wait for, here and
     /// now (synchronously: the harness has no loop to keep free), and hand
     /// them in. The tables are the process-wide ones of
-    /// [`crate::duct_hb::table`], so a test binary builds each once (4–93 s
-    /// at opt-level 1). Without this call the stations fit Newtonian and
+    /// [`crate::duct_hb::table`], from the shipped surface (no solve). Without this call the stations fit Newtonian and
     /// power law only and flag `yield_stress_not_tested`, as a real station
     /// does while its table is still being built.
     pub fn build_hb_tables(&mut self) -> Result<(), crate::duct_hb::DuctHbError> {

@@ -485,10 +485,9 @@ impl HelicalStation {
     }
 
     /// The aspect ratio `h/b` whose yield-stress table this station still
-    /// waits for (none once it has one). The core does not build it: the
-    /// build takes 4–93 s (37 s for the default channel), so a shell builds
-    /// it off the loop (or the deterministic harness synchronously) and
-    /// hands it in.
+    /// waits for (none once it has one). The core does not make it: a shell
+    /// does (off the loop, from the shipped surface, [`crate::duct_hb::table`];
+    /// the deterministic harness on request) and hands it in.
     pub fn hb_table_wanted(&self) -> Option<f64> {
         self.hb_table.is_none().then(|| self.cfg.channel().alpha())
     }

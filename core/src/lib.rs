@@ -12,8 +12,9 @@
 //! - [`multi`]: several stations on one bus;
 //! - [`rheology`], [`tube_fit`], [`step_plan`], [`steady`], [`stats`],
 //!   [`temperature`], [`calibration`]: the maths, pure functions;
-//! - [`duct`], [`duct_hb`], [`helical_fit`]: the duct-flow solver, its
-//!   tables, and the helical fit;
+//! - [`duct`], [`duct_hb`], [`duct_surface`], [`helical_fit`]: the
+//!   duct-flow solvers, their tables, the shipped surfaces the stations'
+//!   tables come from (no solve at start-up), and the helical fit;
 //! - [`config`], [`record`]: what goes in and what comes out ([`config`]:
 //!   the station configs and the `rheod run` file, parsed once into types
 //!   and checked by one pure validator with every problem's key path);
@@ -31,6 +32,7 @@ pub mod config;
 pub mod duct;
 pub(crate) mod duct_grid;
 pub mod duct_hb;
+pub mod duct_surface;
 pub mod export;
 #[cfg(feature = "harness")]
 pub mod harness;

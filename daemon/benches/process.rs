@@ -1,7 +1,9 @@
 //! The whole `rheod` process on this host (no CAN here: `rheod demo --http`,
 //! the service loop, store and endpoints of `rheod run` against simulated rigs
-//! on an in-process bus): start-up time from exec to the ready line, and peak
-//! RSS with four stations (two Marsh, two helical) once each has measured.
+//! on an in-process bus): start-up time from exec to the ready line and to
+//! the first `/readyz` 200, and peak RSS once each station has measured, for
+//! the plain `rheod demo --http` (one Marsh, one helical station) and for
+//! four stations (two of each).
 //! The simulated rigs run in the same process, so the RSS is an upper bound
 //! of `rheod run`'s; the VM test `four_stations_start_up_time_and_peak_rss`
 //! measures `rheod run` itself over vcan.
@@ -50,12 +52,15 @@ fn free_port() -> u16 {
 }
 
 /// Start rheod; returns the child and a channel of its stdout lines.
-fn spawn(config: &Path, data: &Path) -> (Child, mpsc::Receiver<String>, Instant) {
+fn spawn(config: Option<&Path>, data: &Path) -> (Child, mpsc::Receiver<String>, Instant, u16) {
+    let port = free_port();
+    let mut cmd = Command::new(RHEOD);
+    cmd.args(["demo", "--http", &format!("127.0.0.1:{port}")]);
+    if let Some(c) = config {
+        cmd.arg("--config").arg(c);
+    }
     let t0 = Instant::now();
-    let mut child = Command::new(RHEOD)
-        .args(["demo", "--http", &format!("127.0.0.1:{}", free_port())])
-        .arg("--config")
-        .arg(config)
+    let mut child = cmd
         .arg("--data-dir")
         .arg(data)
         .stdout(Stdio::piped())
@@ -71,7 +76,29 @@ fn spawn(config: &Path, data: &Path) -> (Child, mpsc::Receiver<String>, Instant)
             }
         }
     });
-    (child, rx, t0)
+    (child, rx, t0, port)
+}
+
+/// Poll `GET /readyz` until it answers 200; the time since `t0`.
+fn readyz(port: u16, t0: Instant, limit: Duration) -> Duration {
+    use std::io::{Read, Write};
+    loop {
+        if let Ok(mut s) = std::net::TcpStream::connect(("127.0.0.1", port)) {
+            let _ = s.set_read_timeout(Some(Duration::from_secs(5)));
+            let req = format!(
+                "GET /readyz HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nConnection: close\r\n\r\n"
+            );
+            let mut head = [0u8; 12];
+            if s.write_all(req.as_bytes()).is_ok()
+                && s.read_exact(&mut head).is_ok()
+                && head.ends_with(b"200")
+            {
+                return t0.elapsed();
+            }
+        }
+        assert!(t0.elapsed() < limit, "/readyz never answered 200");
+        std::thread::sleep(Duration::from_millis(2));
+    }
 }
 
 fn wait_line(
@@ -100,31 +127,32 @@ fn stop(mut child: Child) {
     let _ = child.wait();
 }
 
-fn main() {
-    let dir = std::env::temp_dir().join(format!("rheod-process-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    let config = four_station_config(&dir);
+fn median_ms(mut v: Vec<f64>) -> (f64, f64, f64) {
+    v.sort_by(f64::total_cmp);
+    (v[v.len() / 2] * 1e3, v[0] * 1e3, v[v.len() - 1] * 1e3)
+}
 
-    let mut start_ups = Vec::new();
+fn measure(what: &str, config: Option<&Path>, dir: &Path, stations: usize) {
+    let (mut lines, mut ready) = (Vec::new(), Vec::new());
     for i in 0..7 {
-        let data = dir.join(format!("start-{i}"));
-        let (child, rx, t0) = spawn(&config, &data);
+        let data = dir.join(format!("start-{what}-{i}"));
+        let (child, rx, t0, port) = spawn(config, &data);
         wait_line(&rx, Duration::from_secs(60), |v| v["event"] == "ready");
-        start_ups.push(t0.elapsed().as_secs_f64());
+        lines.push(t0.elapsed().as_secs_f64());
+        ready.push(readyz(port, t0, Duration::from_secs(60)).as_secs_f64());
         stop(child);
     }
-    start_ups.sort_by(f64::total_cmp);
+    let (l, l0, l1) = median_ms(lines);
+    let (r, r0, r1) = median_ms(ready);
     println!(
-        "start-up, exec to ready line, 4 stations: median {:.1} ms (min {:.1}, max {:.1}, 7 runs)",
-        start_ups[3] * 1e3,
-        start_ups[0] * 1e3,
-        start_ups[6] * 1e3
+        "start-up, {what}: exec to ready line median {l:.1} ms (min {l0:.1}, max {l1:.1}); \
+         to /readyz 200 median {r:.1} ms (min {r0:.1}, max {r1:.1}); 7 runs"
     );
 
-    let (child, rx, t0) = spawn(&config, &dir.join("rss"));
+    let (child, rx, t0, _) = spawn(config, &dir.join(format!("rss-{what}")));
     wait_line(&rx, Duration::from_secs(60), |v| v["event"] == "ready");
     let mut measured = std::collections::BTreeSet::new();
-    while measured.len() < 4 {
+    while measured.len() < stations {
         let v = wait_line(&rx, Duration::from_secs(300), |v| {
             v["record"] == "cycle" || v["record"] == "interval"
         });
@@ -144,12 +172,20 @@ fn main() {
             .expect("a VmHWM/VmRSS line")
     };
     println!(
-        "4 stations ({}), after {:.0} s: peak RSS (VmHWM) {:.1} MiB, RSS {:.1} MiB",
+        "{what} ({}), after {:.0} s: peak RSS (VmHWM) {:.1} MiB, RSS {:.1} MiB",
         measured.into_iter().collect::<Vec<_>>().join(", "),
         t0.elapsed().as_secs_f64(),
         kib("VmHWM:") / 1024.0,
         kib("VmRSS:") / 1024.0
     );
     stop(child);
+}
+
+fn main() {
+    let dir = std::env::temp_dir().join(format!("rheod-process-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let config = four_station_config(&dir);
+    measure("rheod demo --http (2 stations)", None, &dir, 2);
+    measure("4 stations", Some(&config), &dir, 4);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -264,9 +264,9 @@ pub fn run_in(
     let mut h = Harness::with_stations(&scene, StationSet::from_stations(stations)?)?;
     // Paced, as `rheod run` does: the yield-stress tables on a background
     // thread, handed in when ready. Unpaced (`--speed 0`) the rig would run
-    // a dozen intervals in the seconds a table takes, every one of them
+    // intervals faster than a thread is scheduled, the first of them
     // `yield_stress_not_tested`; nothing there is real-time, so the tables
-    // are built first.
+    // are made first.
     let mut hb_tables = if opts.speed > 0.0 {
         crate::run::spawn_hb_tables(h.stations.hb_tables_wanted())
     } else {

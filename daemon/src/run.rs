@@ -7,11 +7,13 @@
 //! line. On shutdown every station is aborted to its safe state and the safe
 //! commands are sent before the loop returns.
 //!
-//! The helical stations' yield-stress tables ([`rheo_core::duct_hb`], 4–93 s of
-//! CPU each) are built on a background thread started with the loop, at the
-//! lowest scheduling priority so the loop keeps its latency; each table goes
-//! to the stations through a channel when it is ready. Start-up is not held
-//! up: until then the intervals fit Newtonian and power law only and say so.
+//! The helical stations' yield-stress tables ([`rheo_core::duct_hb::table`])
+//! are made on a background thread started with the loop, at the lowest
+//! scheduling priority, and go to the stations through a channel. They come
+//! from the shipped surface ([`rheo_core::duct_surface`]) in microseconds;
+//! the thread stays so that nothing on the loop depends on how they are
+//! made. Until one arrives the intervals fit Newtonian and power law only
+//! and say so.
 //!
 //! This module owns the loop; it must not hold station logic — that lives in
 //! the cores — nor the configuration, which is [`crate::config`]'s (imported
