@@ -308,3 +308,74 @@ fn stop_finishes_the_cycle_and_abort_is_immediate() {
         h.faults()
     );
 }
+
+/// A start after a crash mid-pressurise (the vcan SIGKILL test, on a busy
+/// machine): the tank still holds more than the line's limit and valve 6
+/// is shut, as the killed run left it, but has not reported yet. Gauge 8's
+/// 259 kPa is then the tank's, not the line's: no `line_overpressure`
+/// latch in the first tenth of a second, which left the station faulted
+/// until an operator came. Above the tank's own limit it still trips at
+/// once, and once valve 6 reports open the line's limit holds again.
+#[test]
+fn gauge_8_before_valve_6_has_reported_is_held_to_the_tank_limit() {
+    use protocol::{Message, Node, Reading, StationSlot, ValvePosition};
+    use rheo_core::shared::{Output, StationCore};
+    let cfg = station_config_for(&oil(), 0);
+    let slot = StationSlot::new(cfg.slot).unwrap();
+    let mut st = rheo_core::Station::new(cfg, Duration::ZERO).unwrap();
+    st.handle_command(Duration::ZERO, rheo_core::OperatorCommand::Start);
+    let mut seq = 0u8;
+    let mut send = |st: &mut rheo_core::Station, ms: u64, c: Component, reading: Reading| {
+        seq = seq.wrapping_add(1);
+        let msg = Message::Measurement {
+            node: Node::new(slot, c),
+            seq,
+            reading,
+        };
+        st.handle_message(Duration::from_millis(ms), &msg);
+    };
+    let pg8 = |p: f64| Reading::Pressure {
+        pressure_pa: p,
+        sensor_fault: false,
+    };
+    let faults = |st: &mut rheo_core::Station| {
+        let mut n = Vec::new();
+        while let Some(o) = st.poll_output() {
+            if let Output::Fault(f) = o {
+                n.push(f);
+            }
+        }
+        n
+    };
+    send(&mut st, 100, Component::Gauge8, pg8(259e3));
+    assert!(
+        faults(&mut st).is_empty(),
+        "tripped before valve 6 reported"
+    );
+    assert_ne!(st.phase(), PhaseName::Faulted);
+    // Above the tank's own limit it trips whatever valve 6 says.
+    let mut st2 = rheo_core::Station::new(station_config_for(&oil(), 0), Duration::ZERO).unwrap();
+    st2.handle_command(Duration::ZERO, rheo_core::OperatorCommand::Start);
+    send(&mut st2, 100, Component::Gauge8, pg8(700e3));
+    let f = faults(&mut st2);
+    assert!(
+        matches!(
+            f.first().map(|f| &f.interlock),
+            Some(Interlock::LineOverpressure { .. })
+        ),
+        "{f:?}"
+    );
+    // Valve 6 reports open: gauge 8 sees the line, whose limit applies.
+    send(
+        &mut st,
+        150,
+        Component::ValveEv6,
+        Reading::ValvePosition(ValvePosition::Open),
+    );
+    send(&mut st, 200, Component::Gauge8, pg8(259e3));
+    let f = faults(&mut st);
+    assert!(
+        matches!(f.first().map(|f| &f.interlock), Some(Interlock::LineOverpressure { pressure_pa }) if *pressure_pa > 250e3),
+        "{f:?}"
+    );
+}

@@ -352,6 +352,14 @@ impl Actuators {
         })
     }
 
+    /// Whether `c` has reported its state at all since this station started
+    /// (before its first report it is as the last run left it, unknown).
+    pub fn has_reported(&self, c: Component) -> bool {
+        self.items
+            .iter()
+            .any(|a| a.component == c && a.report.is_some())
+    }
+
     /// Whether every switched actuator reports the commanded state.
     pub fn settled(&self) -> bool {
         self.items

@@ -1046,8 +1046,14 @@ impl Station {
             Event::Tube { pressure_pa, .. } => {
                 // While valve 6 connects the tube to the line, gauge 8 guards the
                 // line pressure; once 6 is shut the tube sees the tank and the
-                // tank's limit applies.
-                let limit = if self.actuators.is_closed(Component::ValveEv6) {
+                // tank's limit applies. Before 6 has reported at all (a start
+                // after a crash mid-pressurise: the tank still holds more
+                // than the line's limit, 6 shut as the last run left it) the
+                // reading may be the tank's, so the tank's limit applies
+                // until the report, a fraction of a second later; the safe
+                // state has commanded 6 shut in any case.
+                let ev6 = Component::ValveEv6;
+                let limit = if self.actuators.is_closed(ev6) || !self.actuators.has_reported(ev6) {
                     self.cfg.tank_pressure_max_pa
                 } else {
                     self.cfg.line_pressure_max_pa
