@@ -319,7 +319,7 @@ fn stop_finishes_the_cycle_and_abort_is_immediate() {
 #[test]
 fn gauge_8_before_valve_6_has_reported_is_held_to_the_tank_limit() {
     use protocol::{Message, Node, Reading, StationSlot, ValvePosition};
-    use rheo_core::shared::{Output, StationCore};
+    use rheo_core::shared::Output;
     let cfg = station_config_for(&oil(), 0);
     let slot = StationSlot::new(cfg.slot).unwrap();
     let mut st = rheo_core::Station::new(cfg, Duration::ZERO).unwrap();
