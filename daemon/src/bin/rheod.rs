@@ -415,7 +415,12 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
                 rheo_core::multi::AnyStation::Marsh(_) => &marsh_scene,
                 rheo_core::multi::AnyStation::Helical(_) => &helical_scene,
             };
+            // The simulated rig's own physics (its own duct solver for a
+            // helical rig) is built here, before the stations start: the
+            // demo's start-up includes it, `rheod run`'s does not.
+            let built = std::time::Instant::now();
             let plant = device_sim::Plant::new(scene, &[s.slot()]);
+            tracing::info!(station = %s.name(), scene = %scene.name, took_s = built.elapsed().as_secs_f64(), "simulated rig built");
             let ep = bus.endpoint(&[transport::Filter::slot(s.slot()), transport::Filter::NMT]);
             let mut stop = stop_rx.clone();
             plants.push(tokio::spawn(async move {
