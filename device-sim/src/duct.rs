@@ -6,7 +6,8 @@
 //! everything else: bilinear (Q1) elements with 2×2 Gauss quadrature on a
 //! uniform grid, Newton on the energy with a banded Cholesky written here,
 //! two grids and second-order Richardson extrapolation. Results are cached
-//! per `(n, α)` so a run of many seeded scenes solves once.
+//! per `(n, α)` so a run of many seeded scenes solves once, and the built-in
+//! scenes' `(n, α)` are solved ahead of time ([`crate::duct_seed`]).
 
 use std::collections::HashMap;
 use std::sync::{Mutex, OnceLock};
@@ -19,13 +20,19 @@ pub fn flux(n: f64, alpha: f64) -> f64 {
     if let Some(f) = cache.lock().ok().and_then(|c| c.get(&key).copied()) {
         return f;
     }
-    let coarse = solve(n, alpha, 20);
-    let fine = solve(n, alpha, 40);
-    let f = fine + (fine - coarse) / 3.0;
+    let f = crate::duct_seed::power_law_flux(n, alpha).unwrap_or_else(|| solve_flux(n, alpha));
     if let Ok(mut c) = cache.lock() {
         c.insert(key, f);
     }
     f
+}
+
+/// [`flux`] without the cache or the seed: two grids and the extrapolation
+/// (0.4–0.5 s). For the seed's generator and its check.
+pub fn solve_flux(n: f64, alpha: f64) -> f64 {
+    let coarse = solve(n, alpha, 20);
+    let fine = solve(n, alpha, 40);
+    fine + (fine - coarse) / 3.0
 }
 
 fn solve(n: f64, alpha: f64, ny: usize) -> f64 {

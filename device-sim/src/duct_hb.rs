@@ -64,7 +64,9 @@
 //! direct solves between the nodes: ≤ 10⁻⁴ for `t ≤ 0.45` (10⁻³ for long
 //! ducts), ≤ 7·10⁻⁴ at `t = 0.75`, ≤ 3·10⁻³ at `t = 0.875`, the size of the
 //! solves' own noise there. Tables are cached per `(n, α)` behind a
-//! `OnceLock<Mutex<HashMap>>`. A first call per `(n, α)` costs 0.3–0.7 s
+//! `OnceLock<Mutex<HashMap>>`, and the built-in scenes' node fluxes are
+//! solved ahead of time ([`crate::duct_seed`]). Otherwise a first call per
+//! `(n, α)` costs 0.3–0.7 s
 //! (α ≥ 0.5) to ~1.1 s (α = 0.1–0.25) at opt-level 1 on a shared 2-core
 //! machine, hardly less in release (the time goes into `powf`/`exp`); later
 //! calls ~0.1 µs.
@@ -214,10 +216,22 @@ fn table(n: f64, alpha: f64) -> Arc<Table> {
     t
 }
 
+/// The extrapolated fluxes at the table's nodes `t = Y/Y_c` (without
+/// `t = 1`), solved: what [`flux_hb`] builds its table from on a first call
+/// per `(n, α)`. For the seed's generator and its check
+/// ([`crate::duct_seed`]).
+pub fn node_fluxes(n: f64, alpha: f64) -> Vec<f64> {
+    let yc = critical_yield_number(alpha);
+    fluxes_extrapolated(n, alpha, &T_NODES.map(|t| t * yc))
+}
+
 fn build_table(n: f64, alpha: f64) -> Table {
     let yc = critical_yield_number(alpha);
     let ts: Vec<f64> = T_NODES.to_vec();
-    let fs = fluxes_extrapolated(n, alpha, &ts.iter().map(|t| t * yc).collect::<Vec<_>>());
+    let fs = match crate::duct_seed::yield_stress_fluxes(n, alpha) {
+        Some(fs) => fs.to_vec(),
+        None => node_fluxes(n, alpha),
+    };
     let f0 = fs[0];
     let e = n / (n + 1.0);
     let mut t = ts;

@@ -11,6 +11,7 @@
 
 pub mod duct;
 pub mod duct_hb;
+pub mod duct_seed;
 pub mod fault;
 pub mod fluid;
 pub mod helical;
