@@ -99,6 +99,26 @@ impl StationSet {
         }
     }
 
+    /// Keep `configs` in one rhythm: each cycles every `period_s`
+    /// (`cycle_period_s`), station `k` of `N` starting `k · period_s / N`
+    /// after the operator's start, so their records come `period_s / N`
+    /// apart and stay so (a station that overruns its slot takes its next
+    /// one rather than drifting into another's).
+    ///
+    /// Their long gels are spread the same way (`gel.long_first_s`: station
+    /// `k`'s first comes `long_period_s · (1 + k/N)` after its first fill),
+    /// so the rig is never without records for every station's ten-minute
+    /// rest at once.
+    pub fn keep_rhythm(configs: &mut [StationConfig], period_s: f64) {
+        let n = configs.len().max(1) as f64;
+        for (k, c) in configs.iter_mut().enumerate() {
+            let share = k as f64 / n;
+            c.cycle_period_s = period_s;
+            c.start_delay_s = share * period_s;
+            c.gel.long_first_s = Some(c.gel.long_period_s * (1.0 + share));
+        }
+    }
+
     /// The stations.
     pub fn stations(&self) -> &[AnyStation] {
         &self.stations

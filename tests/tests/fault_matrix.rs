@@ -281,6 +281,7 @@ fn run(case: &Case) -> Outcome {
             seed: None,
             stations: 1,
             stagger_s: 0.0,
+            period_s: None,
         },
         &mut out,
     )

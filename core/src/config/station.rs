@@ -211,6 +211,14 @@ pub struct StationConfig {
     pub command_refresh_s: f64,
     /// Delay from the operator's start to this station's first cycle (stagger).
     pub start_delay_s: f64,
+    /// Cycle period: with a period `P` > 0 a fill starts only in a slot,
+    /// the operator's start plus `start_delay_s` plus `k · P`, the rest
+    /// waiting for it (a slot stays open `P/4`; a cycle that overruns it
+    /// takes the next), so the station keeps its rhythm. Several stations on
+    /// one rig with the same `P` and start delays `P/N` apart give a record
+    /// every `P/N` ([`crate::StationSet::keep_rhythm`]). 0 (the default):
+    /// each fill starts as soon as its rest is ready.
+    pub cycle_period_s: f64,
     /// After the CAN bus returns from a loss that interrupted cycling, the
     /// next cycle starts after this long (instruments report in meanwhile).
     pub bus_resume_s: f64,
@@ -292,8 +300,13 @@ pub struct GelConfig {
     /// Its rest, s (API: 600 s).
     pub long_rest_s: f64,
     /// One long gel in this many seconds: the first fill this long after the
-    /// last one (or after the station's first fill) takes it.
+    /// last one (or `long_first_s` after the station's first fill) takes it.
     pub long_period_s: f64,
+    /// The first long gel: the first fill this long after the station's
+    /// first fill; none: `long_period_s`. Stations in one rhythm take theirs
+    /// at different times ([`crate::StationSet::keep_rhythm`]), so the rig
+    /// is never without records for the ten minutes of every station's gel.
+    pub long_first_s: Option<f64>,
     /// Control valve 7's setpoint while the tube's mud is sheared before the
     /// rest (as a viscometer's 600 rpm stir); none: the highest step of the
     /// cycle's plan (a pressure known to move the mud).
@@ -327,6 +340,7 @@ impl Default for GelConfig {
             long: true,
             long_rest_s: 600.0,
             long_period_s: 3600.0,
+            long_first_s: None,
             shear_pa: None,
             shear_s: 5.0,
             ramp_pa_s: 500.0,
@@ -349,6 +363,7 @@ impl GelConfig {
             ("gel.flow_delay_s", self.flow_delay_s, true),
         ]
         .into_iter()
+        .chain(self.long_first_s.map(|v| ("gel.long_first_s", v, true)))
         .filter_map(|(field, v, zero_ok)| duration_problem(field, v, zero_ok))
         .collect();
         for (field, v) in [
@@ -429,6 +444,7 @@ impl Default for StationConfig {
             heartbeat_timeout_s: 3.5,
             command_refresh_s: 1.0,
             start_delay_s: 0.0,
+            cycle_period_s: 0.0,
             bus_resume_s: 5.0,
             rearm_after_s: 30.0,
             rearm_max_per_hour: 3,
@@ -477,7 +493,7 @@ impl StationConfig {
 
     /// Every duration key: its name, its value in seconds, and whether 0 is
     /// allowed (a delay); each is bounded by [`duration_problem`].
-    pub fn durations(&self) -> [(&'static str, f64, bool); 18] {
+    pub fn durations(&self) -> [(&'static str, f64, bool); 19] {
         [
             ("steady_window_s", self.steady_window_s, false),
             ("step_steady_s", self.step_steady_s, false),
@@ -499,6 +515,7 @@ impl StationConfig {
             ("heartbeat_timeout_s", self.heartbeat_timeout_s, false),
             ("command_refresh_s", self.command_refresh_s, false),
             ("start_delay_s", self.start_delay_s, true),
+            ("cycle_period_s", self.cycle_period_s, true),
             ("bus_resume_s", self.bus_resume_s, true),
             ("rearm_after_s", self.rearm_after_s, true),
         ]

@@ -64,6 +64,7 @@
 
 mod actuators;
 mod gel;
+mod slots;
 
 pub use crate::shared::{OperatorCommand, Output, StationCore, REARM_AFTER_MAX_S};
 pub use actuators::{Pattern, Report, SWITCHED};
@@ -150,6 +151,8 @@ struct Rest {
     dp_zero: SteadyWindow,
     flow_zero: SteadyWindow,
     tank_pa: SteadyWindow,
+    /// Ready and confirmed, waiting for the cycle's slot (module `slots`).
+    waiting_for_slot: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -305,7 +308,8 @@ impl Phase {
     fn limit_s(&self, cfg: &StationConfig) -> Option<(PhaseName, f64)> {
         match self {
             Phase::Idle { .. } | Phase::Faulted => None,
-            Phase::Rest(_) => Some((PhaseName::Rest, cfg.rest_timeout_s)),
+            // A rest may wait up to a period for its slot (module `slots`).
+            Phase::Rest(_) => Some((PhaseName::Rest, cfg.rest_timeout_s + cfg.cycle_period_s)),
             Phase::Fill(f) => Some((PhaseName::Fill, f.timeout_s)),
             Phase::Weigh(_) => Some((PhaseName::Weigh, cfg.weigh_timeout_s)),
             Phase::Pressurise { .. } => Some((PhaseName::Pressurise, cfg.pressurise_timeout_s)),
@@ -398,6 +402,9 @@ pub struct Station {
     thermal: ThermalHistory,
     /// When the gels were last taken (module `gel`).
     gel_schedule: gel::GelSchedule,
+    /// The cycle slots of `cycle_period_s` (module `slots`), from the
+    /// operator's last start; none without a period.
+    slots: Option<slots::Slots>,
 }
 
 fn secs(d: Duration) -> f64 {
@@ -511,6 +518,7 @@ impl Station {
             last_rest: None,
             last_density_kg_m3: None,
             unconfirmed: None,
+            slots: None,
             lost_at_fill_start: 0,
             plan: cfg.fill_steps_pa.clone(),
             plan_source: match cfg.step_plan {
@@ -708,6 +716,9 @@ impl Station {
                     self.stop_requested = false;
                     let start_at =
                         now + crate::config::saturating_duration_s(self.cfg.start_delay_s);
+                    // An operator's start sets the rhythm afresh; a re-arm
+                    // or a bus resume keeps it.
+                    self.slots = slots::Slots::new(start_at, self.cfg.cycle_period_s);
                     if start_at <= now {
                         self.enter_rest(now);
                     } else {
@@ -1326,12 +1337,13 @@ impl Station {
             dp_zero: SteadyWindow::new(w),
             flow_zero: SteadyWindow::new(w),
             tank_pa: SteadyWindow::new(w),
+            waiting_for_slot: false,
         }))
     }
 
     /// The rest is over once its zeroes are steady: the baseline, the last
     /// cycle's record confirmed, and the fill (or a drain of a full tank).
-    fn finish_rest(&mut self, now: Duration, r: Box<Rest>) -> Next {
+    fn finish_rest(&mut self, now: Duration, mut r: Box<Rest>) -> Next {
         if secs(now - self.phase_since) < self.cfg.rest_min_s || !self.actuators.settled() {
             return Next::Stay(Phase::Rest(r));
         }
@@ -1378,19 +1390,32 @@ impl Station {
         // may change only by the mud the level says the tank holds.
         // That confirms (or withdraws) the last cycle's density, which was
         // held for it; the new cycle starts from this zero.
-        let mut moved = false;
-        if let (Some((m0, l0)), Some(rho)) = (self.last_rest, self.last_density_kg_m3) {
-            let unexplained_kg = (m.mean() - m0) - rho * self.cfg.tank_area_m2 * (l.mean() - l0);
-            if unexplained_kg.abs() > self.cfg.tare_tolerance_kg {
-                tracing::warn!(station = %self.cfg.name, unexplained_kg, "strain gauge 19's zero moved since the last rest");
-                moved = true;
+        if !r.waiting_for_slot {
+            let mut moved = false;
+            if let (Some((m0, l0)), Some(rho)) = (self.last_rest, self.last_density_kg_m3) {
+                let unexplained_kg =
+                    (m.mean() - m0) - rho * self.cfg.tank_area_m2 * (l.mean() - l0);
+                if unexplained_kg.abs() > self.cfg.tare_tolerance_kg {
+                    tracing::warn!(station = %self.cfg.name, unexplained_kg, "strain gauge 19's zero moved since the last rest");
+                    moved = true;
+                }
+            }
+            if let Some(mut record) = self.unconfirmed.take() {
+                if moved {
+                    withdraw_density(&mut record, Flag::TareMoved);
+                }
+                self.link.push(Output::Record(record));
             }
         }
-        if let Some(mut record) = self.unconfirmed.take() {
-            if moved {
-                withdraw_density(&mut record, Flag::TareMoved);
+        // Ready, the last record out: with a period the fill waits for its
+        // slot, the windows (and so the zeroes) still taking samples. The
+        // tare check has been made against this rest; it is not repeated.
+        if let Some(slots) = self.slots.as_mut() {
+            if now < slots.fill_at(now) {
+                r.waiting_for_slot = true;
+                return Next::Stay(Phase::Rest(r));
             }
-            self.link.push(Output::Record(record));
+            slots.take(now);
         }
         self.last_rest = Some((m.mean(), l.mean()));
         self.drained = false;
