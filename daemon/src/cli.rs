@@ -151,6 +151,11 @@ pub struct DemoArgs {
     /// Start delay between stations.
     #[arg(long, value_name = "SECONDS", default_value_t = 30.0, value_parser = number::<f64>, allow_negative_numbers = true, conflicts_with = "http")]
     pub stagger: f64,
+    /// Keep the Marsh stations in one rhythm: each starts a cycle every
+    /// this many seconds, station k of N k·SECONDS/N after the start
+    /// (instead of --stagger); a cycle that overruns waits for its next slot.
+    #[arg(long, value_name = "SECONDS", value_parser = number::<f64>, allow_negative_numbers = true, conflicts_with = "http")]
+    pub period: Option<f64>,
 }
 
 /// `rheod decode`.

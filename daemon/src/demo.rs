@@ -43,6 +43,9 @@ pub struct DemoOptions {
     pub stations: u8,
     /// Start-delay between stations.
     pub stagger_s: f64,
+    /// The Marsh stations' cycle period (`cycle_period_s`, starts spread
+    /// over it, [`StationSet::keep_rhythm`]) instead of the stagger.
+    pub period_s: Option<f64>,
 }
 
 /// The fastest `--speed` other than 0 (as fast as possible): a million
@@ -248,7 +251,10 @@ pub fn run_in(
         let mut configs: Vec<StationConfig> = (0..opts.stations)
             .map(|s| station_config_for(&scene, s))
             .collect();
-        StationSet::stagger(&mut configs, opts.stagger_s);
+        match opts.period_s {
+            Some(period_s) => StationSet::keep_rhythm(&mut configs, period_s),
+            None => StationSet::stagger(&mut configs, opts.stagger_s),
+        }
         configs
             .into_iter()
             .map(|c| {
@@ -280,7 +286,8 @@ pub fn run_in(
     let limit = Duration::from_secs(
         900u64
             .saturating_mul(opts.cycles.saturating_add(1))
-            .saturating_add((opts.stagger_s * f64::from(opts.stations)) as u64),
+            .saturating_add((opts.stagger_s * f64::from(opts.stations)) as u64)
+            .saturating_add((opts.period_s.unwrap_or(0.0) * (opts.cycles as f64 + 1.0)) as u64),
     );
     let wall0 = Instant::now();
     let mut printed = 0usize;

@@ -74,6 +74,48 @@ fn demo_runs_several_staggered_stations() {
 }
 
 #[test]
+fn demo_keeps_two_stations_in_one_rhythm_and_refuses_a_bad_period() {
+    let out = rheod(&[
+        "demo",
+        "--scene",
+        "oil",
+        "--cycles",
+        "3",
+        "--stations",
+        "2",
+        "--period",
+        "150",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut fills = 0;
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v["record"] != "cycle" {
+            continue;
+        }
+        // marsh-2 starts 75 s after marsh-1; each fills in a slot of 150 s,
+        // open for a quarter of it.
+        let delay_s = if v["station"] == "marsh-2" { 75.0 } else { 0.0 };
+        let fill_s = v["fill_started_s"].as_f64().unwrap();
+        let into_slot_s = (fill_s - delay_s).rem_euclid(150.0);
+        assert!(into_slot_s <= 37.5 + 0.5, "{line}");
+        fills += 1;
+    }
+    assert_eq!(fills, 6, "{text}");
+    for bad in ["0", "-5", "nan", "1e9"] {
+        let out = rheod(&["demo", "--scene", "oil", "--period", bad]);
+        assert!(!out.status.success(), "--period {bad}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--period"), "--period {bad}: {err}");
+    }
+}
+
+#[test]
 fn demo_reports_a_fault_scene_and_exits_nonzero() {
     let dir = std::env::temp_dir().join(format!("rheod-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

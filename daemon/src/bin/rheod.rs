@@ -605,6 +605,7 @@ fn run(command: Command) -> Result<(), String> {
                 seed: a.seed,
                 stations: a.stations,
                 stagger_s: a.stagger,
+                period_s: a.period,
             };
             if let Some(e) = demo::speed_problem(opts.speed) {
                 return Err(e);
@@ -621,6 +622,14 @@ fn run(command: Command) -> Result<(), String> {
                     "--stagger must be 0 to {stagger_max_s} seconds with {} station(s)",
                     opts.stations
                 ));
+            }
+            if let Some(p) = opts.period_s {
+                let max_s = rheo_core::config::DURATION_MAX_S;
+                if !(p.is_finite() && p > 0.0 && p <= max_s) {
+                    return Err(format!(
+                        "--period must be more than 0 and at most {max_s} seconds, got {p}"
+                    ));
+                }
             }
             let stdout = std::io::stdout();
             let data_dir = a.data_dir.as_deref();
