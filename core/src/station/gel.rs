@@ -703,11 +703,11 @@ impl GelSchedule {
         {
             plan.push((GelKind::Short, cfg.short_rest_s));
         }
-        let long_due = match self.last_long {
-            Some(_) => since(self.last_long, first) >= cfg.long_period_s,
-            None => since(None, first) >= cfg.long_first_s.unwrap_or(cfg.long_period_s),
+        let long_after_s = match self.last_long {
+            Some(_) => cfg.long_period_s,
+            None => cfg.long_first_s.unwrap_or(cfg.long_period_s),
         };
-        if cfg.long && long_due {
+        if cfg.long && since(self.last_long, first) >= long_after_s {
             plan.push((GelKind::Long, cfg.long_rest_s));
         }
         plan
