@@ -623,13 +623,12 @@ fn run(command: Command) -> Result<(), String> {
                     opts.stations
                 ));
             }
-            if let Some(p) = opts.period_s {
-                let max_s = rheo_core::config::DURATION_MAX_S;
-                if !(p.is_finite() && p > 0.0 && p <= max_s) {
-                    return Err(format!(
-                        "--period must be more than 0 and at most {max_s} seconds, got {p}"
-                    ));
-                }
+            // The config's own bound on `cycle_period_s`, named as the flag.
+            if let Some(e) = opts
+                .period_s
+                .and_then(|p| rheo_core::config::duration_problem("--period", p, false))
+            {
+                return Err(format!("{}: {}", e.field, e.reason));
             }
             let stdout = std::io::stdout();
             let data_dir = a.data_dir.as_deref();
