@@ -560,31 +560,45 @@ pub async fn run_stations<T: Transport>(
         let wake_by = deadline
             .map_or(next_tick, |d| d.min(next_tick))
             .max(turn_start);
-        // How long the core call of this turn took (attributed to a
-        // measurement it produced).
-        let mut took = Duration::ZERO;
         let woken = WakeCheck { wake_by };
         tokio::pin!(woken);
-        tokio::select! {
+        // The `select!` only says what woke the loop; the turn's work is
+        // done after it, timed from the wake, so a stall anywhere in the
+        // turn (in a station's computation, a report, a frame sent, or the
+        // process stopped there) is seen at the next turn's start.
+        let wake = tokio::select! {
             biased;
             // First of all after any wake: a stall of the loop is told to
             // the stations before a frame, a timer or a command reaches
             // them, so no silence check blames it on the instruments, and
             // the frames queued behind it keep their kernel timestamps (the
             // stations' clock is not moved: `peek`).
-            late = &mut woken => {
+            late = &mut woken => Wake::Late(late),
+            () = &mut shutdown => Wake::Shutdown,
+            ev = bus.recv() => Wake::Bus(ev),
+            c = next_control(&mut control) => Wake::Control(c),
+            t = next_hb_table(&mut hb_tables) => Wake::HbTable(t),
+            () = tokio::time::sleep_until(next_tick) => Wake::Tick,
+            () = sleep_until(deadline) => Wake::Timer,
+        };
+        woke_at = Instant::now();
+        // How long the core call of this turn took (attributed to a
+        // measurement it produced).
+        let mut took = Duration::ZERO;
+        match wake {
+            Wake::Late(late) => {
                 handle_stall(&mut set, &mut clock, sink, late, woke_at)?;
                 woke_at = Instant::now();
                 continue;
             }
-            () = &mut shutdown => {
+            Wake::Shutdown => {
                 tracing::info!("shutdown: every station to its safe state");
                 sink.stopping();
                 set.handle_command(clock.now(), OperatorCommand::Abort);
                 drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
                 break;
             }
-            ev = bus.recv() => match ev {
+            Wake::Bus(ev) => match ev {
                 Ok(BusEvent::Frame(f, at)) => {
                     let t = clock.frame_time(at);
                     let c0 = std::time::Instant::now();
@@ -599,12 +613,18 @@ pub async fn run_stations<T: Transport>(
                     let t = clock.now();
                     tracing::warn!(state = state.tag(), "CAN bus state");
                     summary.bus_events += 1;
-                    sink.emit(LoopEvent::Bus { t_s: t.as_secs_f64(), state })?;
+                    sink.emit(LoopEvent::Bus {
+                        t_s: t.as_secs_f64(),
+                        state,
+                    })?;
                     if state.is_lost() {
                         set.handle_bus_lost(t, state.tag());
                     } else if state.is_restored() {
                         if summary.unsent_while_down > 0 {
-                            tracing::warn!(frames = summary.unsent_while_down, "frames not sent while the bus was down");
+                            tracing::warn!(
+                                frames = summary.unsent_while_down,
+                                "frames not sent while the bus was down"
+                            );
                             summary.unsent_while_down = 0;
                         }
                         set.handle_bus_restored(t);
@@ -618,7 +638,7 @@ pub async fn run_stations<T: Transport>(
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
-            c = next_control(&mut control) => match c {
+            Wake::Control(c) => match c {
                 Some(c) => {
                     let t = clock.now();
                     let calibrating = match &c.calibrate {
@@ -632,23 +652,38 @@ pub async fn run_stations<T: Transport>(
                     let ok = set.handle_command_for(t, &c.station, c.command);
                     if ok {
                         tracing::info!(station = %c.station, action = action_name(c.command), "operator command");
-                        sink.emit(LoopEvent::Control { t_s: t.as_secs_f64(), station: &c.station, action: if c.calibrate.is_some() { "calibrate" } else { action_name(c.command) }, by: "http" })?;
+                        sink.emit(LoopEvent::Control {
+                            t_s: t.as_secs_f64(),
+                            station: &c.station,
+                            action: if c.calibrate.is_some() {
+                                "calibrate"
+                            } else {
+                                action_name(c.command)
+                            },
+                            by: "http",
+                        })?;
                     }
                     // The asker may have gone; the command stands.
-                    let _ = c.reply.send(if ok { Ok(()) } else { Err(format!("no station {:?}", c.station)) });
+                    let _ = c.reply.send(if ok {
+                        Ok(())
+                    } else {
+                        Err(format!("no station {:?}", c.station))
+                    });
                 }
                 None => control = None,
             },
-            t = next_hb_table(&mut hb_tables) => match t {
+            Wake::HbTable(t) => match t {
                 Some(Ok(table)) => set.handle_hb_table(&table),
-                Some(Err(e)) => tracing::error!(error = %e, "yield-stress table not built; no yield stress will be tested"),
+                Some(Err(e)) => {
+                    tracing::error!(error = %e, "yield-stress table not built; no yield stress will be tested")
+                }
                 None => hb_tables = None,
             },
-            () = tokio::time::sleep_until(next_tick) => {
+            Wake::Tick => {
                 next_tick = Instant::now() + TICK;
                 sink.tick(&set, clock.peek(), bus.stats())?;
             }
-            () = sleep_until(deadline) => {
+            Wake::Timer => {
                 let c0 = std::time::Instant::now();
                 if let Some(d) = deadline {
                     sink.timer_ran(tokio::time::Instant::now().saturating_duration_since(d));
@@ -657,7 +692,6 @@ pub async fn run_stations<T: Transport>(
                 took = c0.elapsed();
             }
         }
-        woke_at = Instant::now();
         sink.computed(took);
         drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
     }
@@ -774,6 +808,24 @@ fn handle_stall(
         set.handle_stall(clock.peek(), took);
     }
     Ok(())
+}
+
+/// What woke the loop: one branch of its `select!`, with what it carried.
+enum Wake {
+    /// The loop woke this much past its timer ([`WakeCheck`]).
+    Late(Duration),
+    /// The shutdown future completed.
+    Shutdown,
+    /// A frame, a bus state change or a receive error.
+    Bus(Result<BusEvent, TransportError>),
+    /// An operator command (`None`: the control channel closed).
+    Control(Option<Control>),
+    /// A yield-stress table (`None`: the table thread is done).
+    HbTable(Option<HbTableResult>),
+    /// The once-a-second tick.
+    Tick,
+    /// The stations' earliest timer.
+    Timer,
 }
 
 /// Ready when a poll finds the loop awake later than `wake_by` by a stall
@@ -935,6 +987,79 @@ mod tests {
             Some(Duration::from_millis(1500))
         );
         assert_eq!(stall(t0 + Duration::from_secs(1), t0), None, "early");
+    }
+
+    /// A turn that stalls after the loop woke (here a report that blocks
+    /// for 600 ms; a SIGSTOP while a station computes is the same) is a
+    /// stall of the loop: the next turn reports it, as long as it was.
+    #[test]
+    fn a_stall_in_the_middle_of_a_turn_is_reported() {
+        use std::sync::{Arc, Mutex};
+        #[derive(Default)]
+        struct Seen {
+            stalled_s: Vec<f64>,
+            ticks: usize,
+        }
+        struct StallingSink(Arc<Mutex<Seen>>);
+        impl Sink for StallingSink {
+            fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError> {
+                if let LoopEvent::LoopStalled { stalled_s, .. } = ev {
+                    self.0.lock().unwrap().stalled_s.push(stalled_s);
+                }
+                Ok(())
+            }
+            fn tick(
+                &mut self,
+                _set: &StationSet,
+                _now: Duration,
+                _bus: TransportStats,
+            ) -> Result<(), RunError> {
+                let first = {
+                    let mut seen = self.0.lock().unwrap();
+                    seen.ticks += 1;
+                    seen.ticks == 1
+                };
+                if first {
+                    std::thread::sleep(Duration::from_millis(600));
+                }
+                Ok(())
+            }
+        }
+        let cfg = RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n").unwrap();
+        let set = cfg.stations(Duration::ZERO).unwrap();
+        let bus = transport::MemoryBus::new();
+        let station_ep = bus.endpoint(&receive_filters(&set));
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let watch = seen.clone();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let shutdown = async move {
+            // Until the turn after the stalling one has run (generous: the
+            // bound is what the test is not about).
+            let t0 = std::time::Instant::now();
+            while watch.lock().unwrap().ticks < 3 && t0.elapsed() < Duration::from_secs(60) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        let mut sink = StallingSink(seen.clone());
+        rt.block_on(run_stations(
+            set,
+            station_ep,
+            RunOptions::default(),
+            None,
+            shutdown,
+            &mut sink,
+        ))
+        .unwrap();
+        let seen = seen.lock().unwrap();
+        assert!(seen.ticks >= 3, "the loop ran on: {} ticks", seen.ticks);
+        assert!(
+            seen.stalled_s.iter().any(|&s| s >= 0.6),
+            "the 600 ms stall in a turn was not reported: {:?}",
+            seen.stalled_s
+        );
     }
 
     #[test]
