@@ -581,13 +581,16 @@ pub async fn run_stations<T: Transport>(
             () = tokio::time::sleep_until(next_tick) => Wake::Tick,
             () = sleep_until(deadline) => Wake::Timer,
         };
+        // The loop was last awake at `slept_since`: a stall found now may
+        // have begun any time after it.
+        let slept_since = woke_at;
         woke_at = Instant::now();
         // How long the core call of this turn took (attributed to a
         // measurement it produced).
         let mut took = Duration::ZERO;
         match wake {
             Wake::Late(late) => {
-                handle_stall(&mut set, &mut clock, sink, late, woke_at)?;
+                handle_stall(&mut set, &mut clock, sink, late, slept_since)?;
                 woke_at = Instant::now();
                 continue;
             }
