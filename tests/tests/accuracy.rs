@@ -11,6 +11,21 @@ fn check_newtonian(scene_name: &str) {
     let mut h = started(&scene);
     let records = run_cycles(&mut h, 5, 900);
     let t = truth(&scene.fluid, records[0].reference_shear_rate_1_s);
+    // Uncalibrated water's σ is 0.5–0.65 % (below), so 1 % is two of its
+    // σ: 30 seeded cycles put 3 % of them past 1 % (the same with and
+    // without the fast finish, issue 17). For water the 1 % holds for the
+    // median cycle, each cycle for its own 3 σ; calibrated, every cycle is
+    // within 0.3 % (tests/calibration.rs).
+    let mut errs: Vec<f64> = records
+        .iter()
+        .map(|r| (r.viscosity_pa_s.unwrap() / t.viscosity_pa_s - 1.0).abs())
+        .collect();
+    errs.sort_by(f64::total_cmp);
+    assert!(
+        errs[errs.len() / 2] < 0.01,
+        "{scene_name}: median viscosity error {:.3} %",
+        errs[errs.len() / 2] * 100.0
+    );
     for r in &records {
         let visc = r.viscosity_pa_s.unwrap();
         let visc_std = r.viscosity_std_pa_s.unwrap();
@@ -19,7 +34,7 @@ fn check_newtonian(scene_name: &str) {
         let visc_err = visc / t.viscosity_pa_s - 1.0;
         let rho_err = rho / t.density_kg_m3 - 1.0;
         assert!(
-            visc_err.abs() < 0.01,
+            scene_name == "water" || visc_err.abs() < 0.01,
             "{scene_name} cycle {}: viscosity off by {:.3} %",
             r.cycle,
             visc_err * 100.0

@@ -156,8 +156,21 @@ pub struct StationConfig {
     /// the laminar, line and fill-volume ceilings (a yield-stress mud gets
     /// five or more from 1.25 τy). `fixed`: always `fill_steps_pa`.
     pub step_plan: crate::step_plan::StepPlanMode,
-    /// Setpoint for the rest of the fill after the last step (default: last step).
+    /// Setpoint for the rest of the fill after the last step (default: last
+    /// step; `fill_finish_fast` may go higher).
     pub fill_finish_pa: Option<f64>,
+    /// Once the steps are measured, the rest of the fill (which measures
+    /// nothing, only fills tank 15 to level sensor 17 for the density) runs
+    /// at the highest setpoint whose flow, from the cycle's two highest
+    /// steps, the inlet valves can still stop within half of the margin
+    /// from LS17's last trip level to `level_high_high_m` in
+    /// `valve_travel_allowance_s`: at most four times the top step, at most
+    /// the plan's line ceiling, never below the finish without it
+    /// (`fill_finish_pa` or the last step). Flow meter 9 watches it: a flow
+    /// above that limit puts control valve 7 back to the finish without it.
+    /// The first cycle, before LS17 has tripped once, finishes without it.
+    /// Default on; off: the finish as before.
+    pub fill_finish_fast: bool,
     /// Control-valve-4 (gas line) setpoint sent at start.
     pub gas_line_setpoint_pa: f64,
     /// Sliding window of the steadiness test.
@@ -419,6 +432,7 @@ impl Default for StationConfig {
             fill_steps_pa: vec![10e3, 16e3, 25e3, 40e3],
             step_plan: crate::step_plan::StepPlanMode::Adaptive,
             fill_finish_pa: None,
+            fill_finish_fast: true,
             gas_line_setpoint_pa: 50e3,
             steady_window_s: 2.0,
             step_steady_s: 3.0,

@@ -111,6 +111,17 @@ const NO_FLOW_M3_S: f64 = 5e-9;
 const PLAN_FLOW_MIN_M3_S: f64 = 1e-6;
 /// Share of the line limit (gauge 8) an adapted plan's top step may reach.
 const PLAN_LINE_SHARE: f64 = 0.8;
+/// Share of the volume between level sensor 17's trip and the high-high
+/// level that the fast finish's flow may run into while the inlet valves
+/// close ([`StationConfig::fill_finish_fast`]).
+const FINISH_MARGIN_SHARE: f64 = 0.5;
+/// The fast finish aims at this share of its flow limit, so that a flow a
+/// little above the prediction (noise, a mud slightly thinner than its
+/// steps said) is no reason to fall back.
+const FINISH_AIM_SHARE: f64 = 0.7;
+/// The fast finish's setpoint is at most this many times the top step's:
+/// the flow is extrapolated from the steps no further.
+const FINISH_RISE_MAX: f64 = 4.0;
 /// Share of the laminar Reynolds limit an adapted plan's top step may reach.
 const PLAN_REYNOLDS_SHARE: f64 = 0.75;
 /// Absolute steadiness tolerances: Δp (Pa), flow (m³/s), mass (kg), level (m).
@@ -132,6 +143,8 @@ struct Latest {
     gas_m3_s: Option<f64>,
     /// Level sensor 17's last state (wet: the tank is full to it).
     ls17_wet: Option<bool>,
+    /// Level transmitter 14's last reading.
+    level_m: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -192,6 +205,9 @@ struct Fill {
     plan_source: StepSource,
     /// Control valve 7's setpoint for the rest of the fill, once finishing.
     finish_pa: f64,
+    /// A fast finish's flow limit and the setpoint it falls back to above
+    /// it ([`StationConfig::fill_finish_fast`]); none otherwise.
+    fast_finish: Option<FastFinish>,
     /// Flow meter 9's last zero-corrected reading.
     last_flow_m3_s: f64,
     /// Transmitter TT26's readings while the steps are measured, and
@@ -217,6 +233,14 @@ impl Fill {
             && self.last_flow_m3_s < PLAN_FLOW_MIN_M3_S
             && self.finish_pa < PLAN_LINE_SHARE * cfg.line_pressure_max_pa
     }
+}
+
+/// A fast finish in force: the flow it may not exceed, and where control
+/// valve 7 goes back to if it does.
+#[derive(Debug, Clone, Copy)]
+struct FastFinish {
+    flow_max_m3_s: f64,
+    fallback_pa: f64,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -380,6 +404,9 @@ pub struct Station {
     stop_requested: bool,
     /// Mass and level at the last rest, for the tare check.
     last_rest: Option<(f64, f64)>,
+    /// What level transmitter 14 read when level sensor 17 last ended a
+    /// fill: the fast finish's margin to high-high counts from it.
+    ls17_trip_level_m: Option<f64>,
     /// The last density measured.
     last_density_kg_m3: Option<f64>,
     /// The last cycle's record, held until strain gauge 19's zero is
@@ -516,6 +543,7 @@ impl Station {
             actuators,
             stop_requested: false,
             last_rest: None,
+            ls17_trip_level_m: None,
             last_density_kg_m3: None,
             unconfirmed: None,
             slots: None,
@@ -1008,6 +1036,7 @@ impl Station {
                 Event::Tank { pressure_pa }
             }
             (Component::LevelTransmitter14, Reading::Level { level_m, .. }) => {
+                self.latest.level_m = Some(level_m);
                 self.still_level_m = match self.phase {
                     Phase::Fill(_) => None,
                     _ => Some(self.still_level_m.map_or(level_m, |l| l.min(level_m))),
@@ -1196,7 +1225,11 @@ impl Station {
     fn fill(&mut self, now: Duration, mut f: Box<Fill>, event: Event) -> Next {
         let t = secs(now);
         match event {
-            Event::Full => return Next::Go(self.weigh_phase(f)),
+            Event::Full => {
+                self.ls17_trip_level_m = self.latest.level_m;
+                return Next::Go(self.weigh_phase(f));
+            }
+            Event::Flow { .. } if f.finishing => self.watch_fast_finish(&mut f),
             Event::Tube { dp_pa, .. } if f.gel.active() => {
                 let dp = dp_pa - f.baseline.dp_zero_pa.0;
                 self.gel_input(now, &mut f, gel::GelInput::Dp(t, dp));
@@ -1437,6 +1470,7 @@ impl Station {
             steady: None,
             steps: Vec::new(),
             finishing: false,
+            fast_finish: None,
             flags: Vec::new(),
             volume: FlowVolume::default(),
             gas: Stats::default(),
@@ -1541,7 +1575,7 @@ impl Station {
             f.plan[f.step]
         } else {
             f.finishing = true;
-            f.finish_pa = match (self.cfg.fill_finish_pa, f.plan_source) {
+            let finish_pa = match (self.cfg.fill_finish_pa, f.plan_source) {
                 // Adapted steps may sit above the configured finish, which
                 // a yield-stress mud might not flow at.
                 (Some(p), StepSource::Adapted { .. } | StepSource::Raised { .. }) => {
@@ -1549,9 +1583,80 @@ impl Station {
                 }
                 (finish, _) => finish.unwrap_or(setpoint_pa),
             };
+            f.fast_finish = self.fast_finish(f, finish_pa);
+            f.finish_pa = match f.fast_finish {
+                Some(ff) => self.fast_finish_pa(f, ff, finish_pa),
+                None => finish_pa,
+            };
             f.finish_pa
         };
         self.set_cv7(next);
+    }
+
+    /// The fast finish's flow limit for `f` (module docs of
+    /// [`StationConfig::fill_finish_fast`]): half the volume from LS17's
+    /// last trip level to high-high, in the valves' travel allowance. None
+    /// when it is off, LS17 has not tripped yet, or there is no margin.
+    fn fast_finish(&self, f: &Fill, fallback_pa: f64) -> Option<FastFinish> {
+        if !self.cfg.fill_finish_fast {
+            return None;
+        }
+        let margin_m = self.cfg.level_high_high_m - self.ls17_trip_level_m?;
+        let flow_max_m3_s = FINISH_MARGIN_SHARE * self.cfg.tank_area_m2 * margin_m
+            / self.cfg.valve_travel_allowance_s.max(f64::MIN_POSITIVE);
+        let top = f
+            .steps
+            .iter()
+            .max_by(|a, b| a.means.flow_m3_s.total_cmp(&b.means.flow_m3_s))?;
+        (margin_m > 0.0 && flow_max_m3_s > top.means.flow_m3_s).then_some(FastFinish {
+            flow_max_m3_s,
+            fallback_pa,
+        })
+    }
+
+    /// The fast finish's setpoint: the top step's, scaled by the Δp that
+    /// [`FINISH_AIM_SHARE`] of the flow limit needs on the local power law of the two highest steps
+    /// (`Δp ∝ Qⁿ′`, `n′` clamped to 0.1–1, so a mud that thins further or a
+    /// flow that turns turbulent gives less flow than predicted, not more),
+    /// capped; never below `floor_pa` (the finish without it).
+    fn fast_finish_pa(&self, f: &Fill, ff: FastFinish, floor_pa: f64) -> f64 {
+        let mut steps: Vec<&MeasuredStep> = f
+            .steps
+            .iter()
+            .filter(|s| s.means.flow_m3_s > PLAN_FLOW_MIN_M3_S && s.means.dp_pa > 0.0)
+            .collect();
+        steps.sort_by(|a, b| a.means.flow_m3_s.total_cmp(&b.means.flow_m3_s));
+        let [.., lo, hi] = steps.as_slice() else {
+            return floor_pa;
+        };
+        let (q1, q2) = (lo.means.flow_m3_s, hi.means.flow_m3_s);
+        let (p1, p2) = (lo.means.dp_pa, hi.means.dp_pa);
+        if q2 <= q1 * (1.0 + 1e-6) || p2 <= p1 {
+            return floor_pa;
+        }
+        let n_local = ((p2 / p1).ln() / (q2 / q1).ln()).clamp(0.1, 1.0);
+        let aim_m3_s = FINISH_AIM_SHARE * ff.flow_max_m3_s;
+        if aim_m3_s <= q2 {
+            return floor_pa;
+        }
+        let rise = (aim_m3_s / q2).powf(n_local).min(FINISH_RISE_MAX);
+        (hi.setpoint_pa * rise)
+            .min(PLAN_LINE_SHARE * self.cfg.line_pressure_max_pa)
+            .max(floor_pa)
+    }
+
+    /// A fast finish that flows more than its limit (the mud thinner at
+    /// the higher setpoint than its steps said): back to the finish
+    /// without it.
+    fn watch_fast_finish(&mut self, f: &mut Fill) {
+        if let Some(ff) = f.fast_finish {
+            if f.last_flow_m3_s > ff.flow_max_m3_s {
+                tracing::info!(station = %self.cfg.name, flow_m3_s = f.last_flow_m3_s, "fast finish above its flow limit: back to the top step");
+                f.fast_finish = None;
+                f.finish_pa = ff.fallback_pa;
+                self.set_cv7(ff.fallback_pa);
+            }
+        }
     }
 
     /// The mud hardly flows at the finish setpoint: double it, up to the
