@@ -585,6 +585,17 @@ pub async fn run_stations<T: Transport>(
         // have begun any time after it.
         let slept_since = woke_at;
         woke_at = Instant::now();
+        // Woken past its timer by a branch other than the check: the loop
+        // stopped inside the `select!`'s poll, after the check had been
+        // polled (a SIGSTOP takes effect at the thread's next system call,
+        // and the next one is the socket read). The frame it brought was
+        // queued behind the stall; the stations hear of the stall first.
+        if !matches!(wake, Wake::Late(_)) {
+            if let Some(late) = stall(wake_by, woke_at) {
+                handle_stall(&mut set, &mut clock, sink, late, slept_since)?;
+                woke_at = Instant::now();
+            }
+        }
         // How long the core call of this turn took (attributed to a
         // measurement it produced).
         let mut took = Duration::ZERO;
@@ -1062,6 +1073,84 @@ mod tests {
             seen.stalled_s.iter().any(|&s| s >= 0.6),
             "the 600 ms stall in a turn was not reported: {:?}",
             seen.stalled_s
+        );
+    }
+
+    /// The loop stopped inside the `select!`'s poll, after the stall check
+    /// was polled and before the socket read returned (where a SIGSTOP lands
+    /// when it finds the loop running: at its next system call): the frame
+    /// that wakes it comes past the loop's timer, and the stall is reported.
+    #[test]
+    fn a_stall_inside_the_wait_for_a_frame_is_reported() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        use std::sync::{Arc, Mutex};
+        /// A bus whose third receive blocks 1.3 s (longer than a tick) and
+        /// then brings a frame; the others wait on the memory bus.
+        struct StopsInRecv {
+            inner: transport::MemoryEndpoint,
+            calls: Arc<AtomicUsize>,
+        }
+        impl Transport for StopsInRecv {
+            async fn recv(&mut self) -> Result<BusEvent, TransportError> {
+                if self.calls.fetch_add(1, Ordering::SeqCst) == 2 {
+                    std::thread::sleep(Duration::from_millis(1300));
+                    let f = protocol::CanFrame::new(protocol::CanId::Standard(0x7ff), &[])
+                        .expect("an empty standard frame");
+                    return Ok(BusEvent::Frame(f, None));
+                }
+                self.inner.recv().await
+            }
+            async fn send(&mut self, frame: &protocol::CanFrame) -> Result<(), TransportError> {
+                self.inner.send(frame).await
+            }
+            fn stats(&self) -> TransportStats {
+                self.inner.stats()
+            }
+        }
+        struct Stalls(Arc<Mutex<Vec<f64>>>);
+        impl Sink for Stalls {
+            fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError> {
+                if let LoopEvent::LoopStalled { stalled_s, .. } = ev {
+                    self.0.lock().unwrap().push(stalled_s);
+                }
+                Ok(())
+            }
+        }
+        let cfg = RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n").unwrap();
+        let set = cfg.stations(Duration::ZERO).unwrap();
+        let bus = transport::MemoryBus::new();
+        let calls = Arc::new(AtomicUsize::new(0));
+        let ep = StopsInRecv {
+            inner: bus.endpoint(&receive_filters(&set)),
+            calls: calls.clone(),
+        };
+        let stalls = Arc::new(Mutex::new(Vec::new()));
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let watch = calls.clone();
+        let shutdown = async move {
+            let t0 = std::time::Instant::now();
+            while watch.load(Ordering::SeqCst) < 4 && t0.elapsed() < Duration::from_secs(60) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        let mut sink = Stalls(stalls.clone());
+        rt.block_on(run_stations(
+            set,
+            ep,
+            RunOptions::default(),
+            None,
+            shutdown,
+            &mut sink,
+        ))
+        .unwrap();
+        assert!(calls.load(Ordering::SeqCst) >= 4, "the loop ran on");
+        let stalls = stalls.lock().unwrap();
+        assert!(
+            stalls.iter().any(|&s| s >= 0.25),
+            "the stop inside the receive was not reported: {stalls:?}"
         );
     }
 

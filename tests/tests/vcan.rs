@@ -943,15 +943,26 @@ fn a_stopped_rheod_blames_no_instrument_and_cycles_on() {
             assert!(t0.elapsed() < Duration::from_secs(240), "no rest");
             std::thread::sleep(Duration::from_millis(20));
         }
+        let unix_s = || {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64())
+        };
+        let before_stop = unix_s();
         daemon.signal("-STOP");
+        let stopped = unix_s();
         std::thread::sleep(length);
+        let before_cont = unix_s();
         daemon.signal("-CONT");
+        let continued = unix_s();
         println!("vcan: rheod stopped for {length:?} at a rest");
         let t0 = std::time::Instant::now();
         while count(&daemon, &is_stall) <= i {
             assert!(
                 t0.elapsed() < Duration::from_secs(60),
-                "no loop_stalled event"
+                "no loop_stalled event after the {length:?} stop (unix s: kill -STOP \
+                 {before_stop:.3}–{stopped:.3}, kill -CONT {before_cont:.3}–{continued:.3}); {}",
+                daemon.context(30)
             );
             std::thread::sleep(Duration::from_millis(50));
         }

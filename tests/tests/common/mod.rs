@@ -84,6 +84,24 @@ impl Proc {
             .collect()
     }
 
+    /// The last `n` stdout lines and all of stderr, for a failure message.
+    pub fn context(&self, n: usize) -> String {
+        let lines = self.lines.lock().unwrap();
+        let tail: Vec<&str> = lines
+            .iter()
+            .rev()
+            .take(n)
+            .rev()
+            .map(String::as_str)
+            .collect();
+        format!(
+            "last lines of {}:\n{}\nstderr:\n{}",
+            self.name,
+            tail.join("\n"),
+            self.stderr.lock().unwrap()
+        )
+    }
+
     pub fn json(&self) -> Vec<Value> {
         self.lines
             .lock()
