@@ -23,6 +23,9 @@
 //! yield-stress muds, counting the intervals after the one that learned the
 //! mud (`SWEEP_ONLY=helical-yield`; `docs/sweep-helical-yield.csv`).
 //!
+//! `SWEEP_FAST_FINISH=0` runs the Marsh half with the finish of the fills
+//! as it was before `fill_finish_fast` (issue 17's "before").
+//!
 //! `cargo bench -p rheo-core --bench sweep` (about 4 min on 2 cores);
 //! `SWEEP_SEEDS=4 cargo bench -p rheo-core --bench sweep` for a quick look.
 
@@ -179,6 +182,9 @@ fn marsh_config(scene: &Scene, s: &MarshSetting) -> StationConfig {
     cfg.steady_window_s = cfg.steady_window_s.min(s.step_s);
     cfg.rest_min_s = s.settle_s;
     cfg.gas_check_s = s.settle_s;
+    // `SWEEP_FAST_FINISH=0`: the finish as before `fill_finish_fast` (the
+    // chart's "before").
+    cfg.fill_finish_fast = std::env::var("SWEEP_FAST_FINISH").map_or(true, |v| v != "0");
     cfg
 }
 
