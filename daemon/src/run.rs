@@ -916,6 +916,35 @@ mod tests {
     use super::*;
     use std::path::Path;
 
+    /// Run `set` over `bus` on a runtime of its own until `done` (polled
+    /// every 20 ms; a minute at most, the bound no test here is about).
+    fn run_until<T: Transport>(
+        set: StationSet,
+        bus: T,
+        sink: &mut impl Sink,
+        done: impl Fn() -> bool,
+    ) {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let shutdown = async move {
+            let t0 = std::time::Instant::now();
+            while !done() && t0.elapsed() < Duration::from_secs(60) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+        };
+        rt.block_on(run_stations(
+            set,
+            bus,
+            RunOptions::default(),
+            None,
+            shutdown,
+            sink,
+        ))
+        .unwrap();
+    }
+
     #[test]
     fn config_errors_name_the_station_and_field() {
         let e = RunConfig::parse("interface = \"vcan0\"\n[[marsh]]\ntube_diameter_m = 0.0\n")
@@ -1045,28 +1074,11 @@ mod tests {
         let station_ep = bus.endpoint(&receive_filters(&set));
         let seen = Arc::new(Mutex::new(Seen::default()));
         let watch = seen.clone();
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        let shutdown = async move {
-            // Until the turn after the stalling one has run (generous: the
-            // bound is what the test is not about).
-            let t0 = std::time::Instant::now();
-            while watch.lock().unwrap().ticks < 3 && t0.elapsed() < Duration::from_secs(60) {
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-        };
         let mut sink = StallingSink(seen.clone());
-        rt.block_on(run_stations(
-            set,
-            station_ep,
-            RunOptions::default(),
-            None,
-            shutdown,
-            &mut sink,
-        ))
-        .unwrap();
+        // Until the turn after the stalling one has run.
+        run_until(set, station_ep, &mut sink, move || {
+            watch.lock().unwrap().ticks >= 3
+        });
         let seen = seen.lock().unwrap();
         assert!(seen.ticks >= 3, "the loop ran on: {} ticks", seen.ticks);
         assert!(
@@ -1125,27 +1137,11 @@ mod tests {
             calls: calls.clone(),
         };
         let stalls = Arc::new(Mutex::new(Vec::new()));
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
         let watch = calls.clone();
-        let shutdown = async move {
-            let t0 = std::time::Instant::now();
-            while watch.load(Ordering::SeqCst) < 4 && t0.elapsed() < Duration::from_secs(60) {
-                tokio::time::sleep(Duration::from_millis(20)).await;
-            }
-        };
         let mut sink = Stalls(stalls.clone());
-        rt.block_on(run_stations(
-            set,
-            ep,
-            RunOptions::default(),
-            None,
-            shutdown,
-            &mut sink,
-        ))
-        .unwrap();
+        run_until(set, ep, &mut sink, move || {
+            watch.load(Ordering::SeqCst) >= 4
+        });
         assert!(calls.load(Ordering::SeqCst) >= 4, "the loop ran on");
         let stalls = stalls.lock().unwrap();
         assert!(

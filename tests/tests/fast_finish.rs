@@ -70,6 +70,15 @@ fn run(scene: &Scene, fast: bool, cycles: usize) -> Run {
     }
 }
 
+/// The highest control-valve-7 setpoint `r` sent from `t0_s` to `t1_s`.
+fn cv7_max(r: &Run, t0_s: f64, t1_s: f64) -> f64 {
+    r.cv7
+        .iter()
+        .filter(|(t, _)| (t0_s..=t1_s).contains(t))
+        .map(|&(_, p)| p)
+        .fold(0.0, f64::max)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -132,30 +141,14 @@ fn the_fast_finish_shortens_the_fill_and_measures_as_well() {
         // The first fill (level sensor 17 never tripped yet) finishes as
         // before; later ones higher than any step of the plan.
         let (_, t0, t1) = fast.fills[0];
-        let first_max = fast
-            .cv7
-            .iter()
-            .filter(|(t, _)| (t0..=t1).contains(t))
-            .map(|&(_, p)| p)
-            .fold(0.0, f64::max);
         let (_, s0, s1) = slow.fills[0];
-        let first_max_slow = slow
-            .cv7
-            .iter()
-            .filter(|(t, _)| (s0..=s1).contains(t))
-            .map(|&(_, p)| p)
-            .fold(0.0, f64::max);
+        let (first_max, first_max_slow) = (cv7_max(&fast, t0, t1), cv7_max(&slow, s0, s1));
         assert_eq!(first_max, first_max_slow, "{name}: the first fill");
         for (cycle, t0, t1) in fast.fills.iter().filter(|f| f.0 >= 2) {
             let r = fast.records.iter().find(|r| r.cycle == *cycle);
             let Some(r) = r else { continue };
             let top = r.steps.iter().map(|s| s.setpoint_pa).fold(0.0, f64::max);
-            let max = fast
-                .cv7
-                .iter()
-                .filter(|(t, _)| (*t0..=*t1).contains(t))
-                .map(|&(_, p)| p)
-                .fold(0.0, f64::max);
+            let max = cv7_max(&fast, *t0, *t1);
             assert!(
                 max > top,
                 "{name}, cycle {cycle}: finish {max} Pa, top step {top} Pa"
