@@ -29,6 +29,7 @@ fn main() {
         ("oil", 1u8),
         ("load-saturated-bus", 1),
         ("mud-power-law", 1),
+        ("mud-power-law", 2),
         ("mud-power-law", 4),
     ] {
         let reps = 3;

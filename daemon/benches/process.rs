@@ -18,9 +18,29 @@ use std::time::{Duration, Instant};
 
 const RHEOD: &str = env!("CARGO_BIN_EXE_rheod");
 
+const SIM_CONFIG: &str = include_str!("../../deploy/rheod-sim.toml");
+
+/// deploy/rheod-sim.toml as it is: its Marsh and its helical station.
+fn two_station_config(dir: &Path) -> std::path::PathBuf {
+    let path = dir.join("rheod-two.toml");
+    std::fs::write(&path, SIM_CONFIG).expect("write the config");
+    path
+}
+
+/// deploy/rheod-sim.toml's Marsh station alone.
+fn one_station_config(dir: &Path) -> std::path::PathBuf {
+    let one = SIM_CONFIG
+        .split("[[helical]]")
+        .next()
+        .expect("a [[marsh]] block before [[helical]]");
+    let path = dir.join("rheod-one.toml");
+    std::fs::write(&path, one).expect("write the config");
+    path
+}
+
 /// deploy/rheod-sim.toml with its two stations, and each again in slots 2, 3.
 fn four_station_config(dir: &Path) -> std::path::PathBuf {
-    let text = include_str!("../../deploy/rheod-sim.toml");
+    let text = SIM_CONFIG;
     let marsh = text
         .split("[[marsh]]")
         .nth(1)
@@ -132,7 +152,7 @@ fn median_ms(mut v: Vec<f64>) -> (f64, f64, f64) {
     (v[v.len() / 2] * 1e3, v[0] * 1e3, v[v.len() - 1] * 1e3)
 }
 
-fn measure(what: &str, config: Option<&Path>, dir: &Path, stations: usize) {
+fn measure(what: &str, config: Option<&Path>, dir: &Path, stations: usize) -> Cost {
     let (mut lines, mut ready) = (Vec::new(), Vec::new());
     for i in 0..7 {
         let data = dir.join(format!("start-{what}-{i}"));
@@ -149,43 +169,210 @@ fn measure(what: &str, config: Option<&Path>, dir: &Path, stations: usize) {
          to /readyz 200 median {r:.1} ms (min {r0:.1}, max {r1:.1}); 7 runs"
     );
 
-    let (child, rx, t0, _) = spawn(config, &dir.join(format!("rss-{what}")));
-    wait_line(&rx, Duration::from_secs(60), |v| v["event"] == "ready");
-    let mut measured = std::collections::BTreeSet::new();
-    while measured.len() < stations {
-        let v = wait_line(&rx, Duration::from_secs(300), |v| {
-            v["record"] == "cycle" || v["record"] == "interval"
-        });
-        measured.insert(v["station"].as_str().unwrap_or("?").to_string());
+    let mut cost = cycling(what, config, dir, stations, 1);
+    cost.ready_ms = r;
+    cost
+}
+
+/// `copies` processes of `config` at once (each its own bus, port and data
+/// directory), once every station of each has measured and two more
+/// minutes of cycling: their peak and resident RSS summed, and the CPU
+/// they used in those two minutes (user + system, every thread) over the
+/// wall time.
+fn cycling(what: &str, config: Option<&Path>, dir: &Path, stations: usize, copies: usize) -> Cost {
+    let procs: Vec<_> = (0..copies)
+        .map(|i| {
+            let (child, rx, _, _) = spawn(config, &dir.join(format!("rss-{what}-{i}")));
+            wait_line(&rx, Duration::from_secs(60), |v| v["event"] == "ready");
+            (child, rx)
+        })
+        .collect();
+    // Since every process was ready.
+    let t0 = Instant::now();
+    for (_, rx) in &procs {
+        let mut measured = std::collections::BTreeSet::new();
+        while measured.len() < stations {
+            let v = wait_line(rx, Duration::from_secs(300), |v| {
+                v["record"] == "cycle" || v["record"] == "interval"
+            });
+            measured.insert(v["station"].as_str().unwrap_or("?").to_string());
+        }
     }
     // Two more minutes of cycling: the store, the ring buffers and the HTTP
-    // side have had their fill.
-    std::thread::sleep(Duration::from_secs(120));
-    let status =
-        std::fs::read_to_string(format!("/proc/{}/status", child.id())).expect("/proc status");
-    let kib = |key: &str| -> f64 {
-        status
-            .lines()
-            .find_map(|l| l.strip_prefix(key))
-            .and_then(|v| v.split_whitespace().next())
-            .and_then(|v| v.parse::<f64>().ok())
-            .expect("a VmHWM/VmRSS line")
+    // side have had their fill. (The line channels fill meanwhile: a few
+    // hundred lines.)
+    let cpu = |procs: &[(Child, mpsc::Receiver<String>)]| -> f64 {
+        procs.iter().map(|(c, _)| cpu_s(c.id())).sum()
     };
+    let (cpu0, wall0) = (cpu(&procs), Instant::now());
+    std::thread::sleep(Duration::from_secs(120));
+    let cpu_share = (cpu(&procs) - cpu0) / wall0.elapsed().as_secs_f64();
+    let (mut peak_mib, mut rss_mib) = (0.0, 0.0);
+    for (child, _) in &procs {
+        let status =
+            std::fs::read_to_string(format!("/proc/{}/status", child.id())).expect("/proc status");
+        let kib = |key: &str| -> f64 {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(key))
+                .and_then(|v| v.split_whitespace().next())
+                .and_then(|v| v.parse::<f64>().ok())
+                .expect("a VmHWM/VmRSS line")
+        };
+        peak_mib += kib("VmHWM:") / 1024.0;
+        rss_mib += kib("VmRSS:") / 1024.0;
+    }
     println!(
-        "{what} ({}), after {:.0} s: peak RSS (VmHWM) {:.1} MiB, RSS {:.1} MiB",
-        measured.into_iter().collect::<Vec<_>>().join(", "),
+        "{what} ({copies} process{}, {} stations), after {:.0} s: peak RSS (VmHWM) \
+         {peak_mib:.1} MiB, RSS {rss_mib:.1} MiB, CPU {:.2} % of one core over the last 120 s",
+        if copies == 1 { "" } else { "es" },
+        stations * copies,
         t0.elapsed().as_secs_f64(),
-        kib("VmHWM:") / 1024.0,
-        kib("VmRSS:") / 1024.0
+        cpu_share * 100.0
     );
-    stop(child);
+    for (child, _) in procs {
+        stop(child);
+    }
+    Cost {
+        stations: stations * copies,
+        buses: copies,
+        ready_ms: f64::NAN,
+        peak_mib,
+        rss_mib,
+        cpu_percent: cpu_share * 100.0,
+    }
+}
+
+/// What one configuration cost.
+struct Cost {
+    stations: usize,
+    /// Buses, one `rheod` each.
+    buses: usize,
+    ready_ms: f64,
+    peak_mib: f64,
+    rss_mib: f64,
+    cpu_percent: f64,
+}
+
+/// CPU seconds (user + system, all threads) process `pid` has used: fields
+/// 14 and 15 of `/proc/PID/stat`, in clock ticks.
+fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("/proc stat");
+    // The command name (field 2) is in parentheses and may hold spaces.
+    let after = stat
+        .rsplit_once(')')
+        .map(|(_, r)| r)
+        .expect("a (comm) field");
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    // `after` starts at field 3 (state): utime is field 14, stime 15.
+    let ticks = |i: usize| -> f64 { fields[i - 3].parse().expect("a tick count") };
+    let hz = rustix::param::clock_ticks_per_second() as f64;
+    (ticks(14) + ticks(15)) / hz
 }
 
 fn main() {
     let dir = std::env::temp_dir().join(format!("rheod-process-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    let config = four_station_config(&dir);
     measure("rheod demo --http (2 stations)", None, &dir, 2);
-    measure("4 stations", Some(&config), &dir, 4);
+    let costs = [
+        measure("1 station", Some(&one_station_config(&dir)), &dir, 1),
+        measure("2 stations", Some(&two_station_config(&dir)), &dir, 2),
+        measure("4 stations", Some(&four_station_config(&dir)), &dir, 4),
+        // Sixteen stations are four buses (a bus addresses four slots):
+        // one `rheod` each, all at once.
+        cycling("16 stations", Some(&four_station_config(&dir)), &dir, 4, 4),
+    ];
+    let mut csv = String::from(
+        "stations,buses_and_processes,ready_ms,peak_rss_mib,rss_mib,cpu_percent_of_one_core\n",
+    );
+    for c in &costs {
+        csv.push_str(&format!(
+            "{},{},{},{:.2},{:.2},{:.3}\n",
+            c.stations,
+            c.buses,
+            // Start-up is timed for one process only.
+            if c.ready_ms.is_nan() {
+                String::new()
+            } else {
+                format!("{:.1}", c.ready_ms)
+            },
+            c.peak_mib,
+            c.rss_mib,
+            c.cpu_percent
+        ));
+    }
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs");
+    std::fs::write(docs.join("cost-stations.csv"), csv).expect("write docs/cost-stations.csv");
+    std::fs::write(docs.join("cost-stations.svg"), chart(&costs))
+        .expect("write docs/cost-stations.svg");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Two bar panels against the number of stations: CPU (% of one core) and
+/// peak RSS (MiB), each bar labelled with its value.
+fn chart(costs: &[Cost]) -> String {
+    use std::fmt::Write;
+    let (w, h) = (640.0, 300.0);
+    let mut s = String::new();
+    let _ = write!(
+        s,
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" \
+         viewBox=\"0 0 {w} {h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"{w}\" height=\"{h}\" fill=\"white\"/>\n\
+         <text x=\"{}\" y=\"20\" text-anchor=\"middle\" font-size=\"14\">rheod demo --http \
+         cost against stations (simulated rigs in-process, 120 s cycling)</text>\n",
+        w / 2.0
+    );
+    /// A panel: its title, the value it draws and the value's unit.
+    type Panel = (&'static str, fn(&Cost) -> f64, &'static str);
+    let panels: [Panel; 2] = [
+        ("CPU, % of one core", |c| c.cpu_percent, "%"),
+        ("peak RSS, MiB", |c| c.peak_mib, " MiB"),
+    ];
+    for (p, (title, value, unit)) in panels.iter().enumerate() {
+        let (ox, oy, pw, ph) = (60.0 + p as f64 * 300.0, 50.0, 240.0, 200.0);
+        let top = costs.iter().map(value).fold(0.0, f64::max).max(1e-9) * 1.25;
+        let _ = write!(
+            s,
+            "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{title}</text>\n\
+             <line x1=\"{ox}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n\
+             <line x1=\"{ox}\" y1=\"{oy}\" x2=\"{ox}\" y2=\"{}\" stroke=\"black\"/>\n",
+            ox + pw / 2.0,
+            oy - 8.0,
+            oy + ph,
+            ox + pw,
+            oy + ph,
+            oy + ph
+        );
+        let bw = pw / costs.len() as f64;
+        for (i, c) in costs.iter().enumerate() {
+            let v = value(c);
+            let bh = ph * v / top;
+            let x = ox + bw * (i as f64 + 0.2);
+            let _ = write!(
+                s,
+                "<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{bh:.1}\" fill=\"#4a7ab5\"/>\n\
+                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{v:.2}{unit}</text>\n\
+                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{} station{}</text>\n\
+                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"10\">{}</text>\n",
+                oy + ph - bh,
+                bw * 0.6,
+                x + bw * 0.3,
+                oy + ph - bh - 4.0,
+                x + bw * 0.3,
+                oy + ph + 16.0,
+                c.stations,
+                if c.stations == 1 { "" } else { "s" },
+                x + bw * 0.3,
+                oy + ph + 30.0,
+                if c.buses == 1 {
+                    "one bus".to_string()
+                } else {
+                    format!("{} buses, {} rheod", c.buses, c.buses)
+                }
+            );
+        }
+    }
+    s.push_str("</svg>\n");
+    s
 }
