@@ -1,5 +1,6 @@
 //! Records per hour and the spread of the intervals between records, for
-//! 1–4 Marsh stations on one rig (issue 17, point 2): deterministic harness
+//! 1–4 Marsh stations on one rig (issue 17, point 2), and two sharing the
+//! rig's gels: deterministic harness
 //! runs, so the figures are exact for the seed, not timings.
 //!
 //! `cargo bench -p rheo-core --bench rhythm`
@@ -24,10 +25,27 @@ struct Row {
 
 /// `period_s`: the rhythm's period, or free running with starts spread by
 /// `spread_s / N` (what `--stagger` does).
-fn run(scene: &Scene, stations: u8, period_s: Option<f64>, spread_s: f64) -> Row {
+///
+/// `gels`: each station's 10-s gel at most once in `.0` seconds
+/// (`gel.short_period_s`) and its 10-min gel every `.1` seconds
+/// (`gel.long_period_s`); `None` keeps the scene's (a 10-s gel every fill,
+/// a 10-min gel an hour).
+fn run(
+    scene: &Scene,
+    stations: u8,
+    period_s: Option<f64>,
+    spread_s: f64,
+    gels: Option<(f64, f64)>,
+) -> Row {
     let mut configs: Vec<_> = (0..stations)
         .map(|s| station_config_for(scene, s))
         .collect();
+    if let Some((short_s, long_s)) = gels {
+        for c in &mut configs {
+            c.gel.short_period_s = short_s;
+            c.gel.long_period_s = long_s;
+        }
+    }
     match period_s {
         Some(p) => StationSet::keep_rhythm(&mut configs, p),
         None => StationSet::stagger(&mut configs, spread_s / f64::from(stations)),
@@ -90,13 +108,13 @@ fn main() {
         // The period: one free-running station's usual fill-to-fill time
         // (the median: a cycle with the 10-minute gel overruns its slot and
         // takes the next), 5 % over, rounded up to 5 s.
-        let alone = run(&s, 1, None, 0.0);
+        let alone = run(&s, 1, None, 0.0, None);
         let period_s = (alone.median_fill_to_fill_s * 1.05 / 5.0).ceil() * 5.0;
         for n in 1..=4u8 {
             let free = if n == 1 {
                 alone.clone()
             } else {
-                run(&s, n, None, period_s)
+                run(&s, n, None, period_s, None)
             };
             print(
                 scene,
@@ -104,8 +122,34 @@ fn main() {
                 &format!("free, starts {:.0} s apart", period_s / f64::from(n)),
                 &free,
             );
-            let kept = run(&s, n, Some(period_s), 0.0);
+            let kept = run(&s, n, Some(period_s), 0.0, None);
             print(scene, n, &format!("period {period_s:.0} s"), &kept);
         }
+    }
+    // Two stations sharing the rig's gels: each takes its 10-s gel every
+    // 20 min and its 10-min gel every 2 h (`gel.short_period_s`,
+    // `gel.long_period_s`), so the rig still has one of each every 10 min and
+    // every hour; the period is one station's fill-to-fill time without a
+    // gel, to the nearest 5 s.
+    println!();
+    println!(
+        "two stations sharing the gels (each: 10-s gel every 1200 s, 10-min gel every 7200 s)"
+    );
+    println!("| scene | stations | schedule | records/h | interval mean | min | max | std |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for scene in ["mud-power-law", "mud-herschel-bulkley"] {
+        let s = Scene::load(scene).unwrap();
+        let bare = run(&s, 1, None, 0.0, Some((86_400.0, 86_400.0)));
+        let period_s = (bare.median_fill_to_fill_s / 5.0).round() * 5.0;
+        let shared = run(&s, 2, Some(period_s), 0.0, Some((1200.0, 7200.0)));
+        print(
+            scene,
+            2,
+            &format!(
+                "period {period_s:.0} s (no-gel fill to fill {:.1} s), gels shared",
+                bare.median_fill_to_fill_s
+            ),
+            &shared,
+        );
     }
 }
