@@ -414,15 +414,26 @@ pub fn power_law_alpha(n: f64) -> f64 {
 
 /// `∫₀¹ f` by 16-point Gauss–Legendre on `panels` equal panels.
 fn gauss_legendre_01(f: impl Fn(f64) -> f64, panels: usize) -> f64 {
+    let [integral] = gauss_legendre_01_each(|s| [f(s)], panels);
+    integral
+}
+
+/// `∫₀¹ f_i` of each of the `N` integrands `f` gives at once, by
+/// [`gauss_legendre_01`]'s rule: integrands that share work (a power of
+/// `s`) take it once per node, each sum in the same order as alone.
+fn gauss_legendre_01_each<const N: usize>(f: impl Fn(f64) -> [f64; N], panels: usize) -> [f64; N] {
     let h = 1.0 / panels as f64;
-    let mut sum = 0.0;
+    let mut sum = [0.0; N];
     for p in 0..panels {
         let mid = (p as f64 + 0.5) * h;
         for (x, w) in GL16_X.iter().zip(GL16_W) {
-            sum += w * (f(mid - 0.5 * h * x) + f(mid + 0.5 * h * x));
+            let (a, b) = (f(mid - 0.5 * h * x), f(mid + 0.5 * h * x));
+            for i in 0..N {
+                sum[i] += w * (a[i] + b[i]);
+            }
         }
     }
-    sum * 0.5 * h
+    sum.map(|s| s * 0.5 * h)
 }
 
 impl Fluid {
@@ -493,26 +504,17 @@ fn profile_moments(ty: f64, n: f64, tw: f64) -> (f64, f64) {
     let xp = if ty > 0.0 { ty / tw } else { 0.0 };
     let p = 1.0 / n + 1.0;
     // Both moments in one pass over the nodes: `s^p` once per node (the
-    // harness's hottest line on a yield-stress mud), each sum in the order
-    // of [`gauss_legendre_01`].
-    let (panels, h) = (4, 0.25);
-    let (mut sum1, mut sum3) = (0.0, 0.0);
-    for panel in 0..panels {
-        let mid = (f64::from(panel) + 0.5) * h;
-        for (x, w) in GL16_X.iter().zip(GL16_W) {
-            let at = |s: f64| {
-                let shape = 1.0 - s.powf(p);
-                let r = xp + (1.0 - xp) * s;
-                (shape * r, shape.powi(3) * r)
-            };
-            let (a1, a3) = at(mid - 0.5 * h * x);
-            let (b1, b3) = at(mid + 0.5 * h * x);
-            sum1 += w * (a1 + b1);
-            sum3 += w * (a3 + b3);
-        }
-    }
-    let moment = |sum: f64| xp * xp + 2.0 * (1.0 - xp) * (sum * 0.5 * h);
-    (moment(sum1), moment(sum3))
+    // harness's hottest line on a yield-stress mud).
+    let [g1, g3] = gauss_legendre_01_each(
+        |s| {
+            let shape = 1.0 - s.powf(p);
+            let r = xp + (1.0 - xp) * s;
+            [shape * r, shape.powi(3) * r]
+        },
+        4,
+    );
+    let moment = |integral: f64| xp * xp + 2.0 * (1.0 - xp) * integral;
+    (moment(g1), moment(g3))
 }
 
 /// The measuring tube between gauges 8 and 11.
