@@ -84,3 +84,20 @@ pub fn assert_safe(h: &Harness, stuck: Option<Component>) {
     }
     assert!(!s.compressor_running, "compressor 12 still running");
 }
+
+/// The values among `checks` (name, value, its standard uncertainty, the
+/// truth) that are off their truth by more than `z` of their uncertainty,
+/// each described. A value stated without an uncertainty must be exact (n = 1
+/// of a Newtonian or Bingham model, τy = 0 of one without a yield stress); a
+/// value not given is not checked.
+pub fn off_truth(checks: &[(&str, Option<f64>, Option<f64>, f64)], z: f64) -> Vec<String> {
+    checks
+        .iter()
+        .filter(|&&(_, v, s, want)| match (v, s) {
+            (Some(v), Some(s)) => (v - want).abs() > z * s,
+            (Some(v), None) => (v - want).abs() > 1e-9 * want.abs().max(1.0),
+            (None, _) => false,
+        })
+        .map(|(what, v, s, want)| format!("{what} {v:?} ± {s:?} against {want}"))
+        .collect()
+}

@@ -12,6 +12,7 @@ use protocol::{Command, Component, Message, StationSlot};
 use rheo_core::harness::{station_config_for, truth, Event, Harness};
 use rheo_core::record::{CycleRecord, PhaseName};
 use rheo_core::OperatorCommand;
+use rheo_integration_tests::off_truth;
 use std::time::Duration;
 
 /// Control valve 7's setpoints the station sent, with their times (s).
@@ -84,12 +85,12 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Every unflagged value of the records against the truth: off by at most
-/// three of its own standard uncertainties.
+/// Every value of the records after the survey, flagged or not, against
+/// the truth: off by at most three of its own standard uncertainties.
 fn assert_within_uncertainty(scene: &Scene, records: &[CycleRecord], label: &str) {
     for r in records.iter().filter(|r| r.cycle >= 2) {
         let t = truth(&scene.fluid, r.reference_shear_rate_1_s);
-        let pairs = [
+        let checks = [
             (
                 "viscosity",
                 r.viscosity_pa_s,
@@ -103,17 +104,13 @@ fn assert_within_uncertainty(scene: &Scene, records: &[CycleRecord], label: &str
                 scene.fluid.density_kg_m3,
             ),
         ];
-        for (what, value, std, truth) in pairs {
-            let (Some(v), Some(s)) = (value, std) else {
-                continue;
-            };
-            assert!(
-                (v - truth).abs() <= 3.0 * s,
-                "{label}, cycle {}: {what} {v} against {truth}, σ {s}, flags {:?}",
-                r.cycle,
-                r.flags
-            );
-        }
+        let off = off_truth(&checks, 3.0);
+        assert!(
+            off.is_empty(),
+            "{label}, cycle {}: {off:?}, flags {:?}",
+            r.cycle,
+            r.flags
+        );
     }
 }
 

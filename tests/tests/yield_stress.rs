@@ -18,7 +18,7 @@ use rheo_core::harness::truth;
 use rheo_core::record::CycleRecord;
 use rheo_core::step_plan::StepSource;
 use rheo_core::tube_fit::Model;
-use rheo_integration_tests::{run_cycles, started};
+use rheo_integration_tests::{off_truth, run_cycles, started};
 
 #[derive(Default, Debug)]
 struct Tally {
@@ -73,20 +73,11 @@ fn gross(t: &mut Tally, scene: &Scene, r: &CycleRecord, seed: u64) {
             truth.flow_behaviour_n,
         ),
     ];
-    for (what, v, s, want) in checks {
-        // A value without its uncertainty must be exact (n = 1 of a
-        // Newtonian or Bingham model, τy = 0 of one without a yield stress).
-        let off = match (v, s) {
-            (Some(v), Some(s)) => (v - want).abs() > GROSS_Z * s,
-            (Some(v), None) => (v - want).abs() > 1e-9 * want.abs().max(1.0),
-            (None, _) => false,
-        };
-        if off {
-            t.gross.push(format!(
-                "seed {seed} cycle {} ({:?}): {what} {v:?} ± {s:?} against {want}",
-                r.cycle, r.step_plan
-            ));
-        }
+    for off in off_truth(&checks, GROSS_Z) {
+        t.gross.push(format!(
+            "seed {seed} cycle {} ({:?}): {off}",
+            r.cycle, r.step_plan
+        ));
     }
 }
 
