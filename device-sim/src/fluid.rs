@@ -360,8 +360,7 @@ impl Fluid {
                 // itself, Q = π R³/τ_w³ ∫ τ² γ̇(τ) dτ over the sheared
                 // annulus τy..τ_w, by Gauss–Legendre quadrature, so an
                 // algebra slip in either is caught by the other.
-                std::f64::consts::PI * r3 / tw.powi(3)
-                    * sheared_integral(ty, tw, |tau| ((tau - ty) / k).powf(1.0 / n))
+                std::f64::consts::PI * r3 / tw.powi(3) * sheared_integral(ty, tw, k, n)
             }
         }
     }
@@ -389,17 +388,74 @@ const GL16_W: [f64; 8] = [
     0.027_152_459_411_754_09,
 ];
 
-/// `∫_{ty}^{tw} τ² γ̇(τ) dτ` for a rate that vanishes at the yield stress
-/// like a power of `τ − ty`: substituting `τ = ty + (tw − ty) u²` smooths
-/// the root there, then 16-point Gauss–Legendre on each of two panels
-/// (relative error under 1e-9 for `n` from 0.2 to 1.6, see the tests).
-fn sheared_integral(ty: f64, tw: f64, rate: impl Fn(f64) -> f64) -> f64 {
+/// `∫_{ty}^{tw} τ² γ̇(τ) dτ` of the Herschel–Bulkley rate
+/// `γ̇ = ((τ − ty)/k)^(1/n)`, which vanishes at the yield stress like a power
+/// of `τ − ty`: substituting `τ = ty + (tw − ty) u²` smooths the root there,
+/// then 16-point Gauss–Legendre on each of two panels (relative error under
+/// 1e-9 for `n` from 0.2 to 1.6, see the tests). The rate at a node is
+/// `((tw − ty)/k)^(1/n) · u^(2/n)`: the node's power depends on `n` alone and
+/// is kept ([`node_powers`]), so one call costs one `powf`, not 32 (the tube's
+/// flow solve calls this at every iteration of every physics step).
+fn sheared_integral(ty: f64, tw: f64, k: f64, n: f64) -> f64 {
+    const PANELS: usize = 2;
     let span = tw - ty;
-    let f = |u: f64| {
-        let tau = ty + span * u * u;
-        tau * tau * rate(tau) * 2.0 * span * u
-    };
-    gauss_legendre_01(f, 2)
+    let scale = (span / k).powf(1.0 / n);
+    node_powers(&FLUX_NODE_POWERS, PANELS, 2.0 / n, |u_pow| {
+        let [integral] = gauss_legendre_01_each(
+            |i, u| {
+                let tau = ty + span * u * u;
+                [tau * tau * scale * u_pow[i] * 2.0 * span * u]
+            },
+            PANELS,
+        );
+        integral
+    })
+}
+
+/// The largest number of nodes [`node_powers`] keeps (four panels of 16).
+const MAX_NODES: usize = 64;
+
+/// `s^p` at every node of [`gauss_legendre_01_each`]'s rule on some panels,
+/// in its order, for one exponent `p` (its bits the key).
+type NodePowers = std::cell::RefCell<Option<(u64, [f64; MAX_NODES])>>;
+
+thread_local! {
+    /// [`sheared_integral`]'s `u^(2/n)`.
+    static FLUX_NODE_POWERS: NodePowers = const { std::cell::RefCell::new(None) };
+    /// [`profile_moments`]'s `s^(1/n + 1)`.
+    static PROFILE_NODE_POWERS: NodePowers = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` with `s_i^exponent` at the nodes of the rule on `panels`
+/// panels, computed (by `powf`, so bit for bit what the integrand would
+/// compute) only when the exponent differs from the last one this cache
+/// saw: a scene's temperature moves `n` between steps, never within a solve.
+fn node_powers<R>(
+    cache: &'static std::thread::LocalKey<NodePowers>,
+    panels: usize,
+    exponent: f64,
+    f: impl FnOnce(&[f64]) -> R,
+) -> R {
+    let count = 16 * panels;
+    debug_assert!(count <= MAX_NODES);
+    cache.with(|cell| {
+        let mut slot = cell.borrow_mut();
+        let powers = match &mut *slot {
+            Some((bits, powers)) if *bits == exponent.to_bits() => powers,
+            other => {
+                let mut powers = [0.0; MAX_NODES];
+                gauss_legendre_01_each(
+                    |i, s| {
+                        powers[i] = s.powf(exponent);
+                        [0.0]
+                    },
+                    panels,
+                );
+                &mut other.insert((exponent.to_bits(), powers)).1
+            }
+        };
+        f(&powers[..count])
+    })
 }
 
 /// Kinetic-energy coefficient `α = 3(3n+1)²/((2n+1)(5n+3))` of the developed
@@ -412,22 +468,22 @@ pub fn power_law_alpha(n: f64) -> f64 {
     3.0 * (3.0 * n + 1.0).powi(2) / ((2.0 * n + 1.0) * (5.0 * n + 3.0))
 }
 
-/// `∫₀¹ f` by 16-point Gauss–Legendre on `panels` equal panels.
-fn gauss_legendre_01(f: impl Fn(f64) -> f64, panels: usize) -> f64 {
-    let [integral] = gauss_legendre_01_each(|s| [f(s)], panels);
-    integral
-}
-
-/// `∫₀¹ f_i` of each of the `N` integrands `f` gives at once, by
-/// [`gauss_legendre_01`]'s rule: integrands that share work (a power of
-/// `s`) take it once per node, each sum in the same order as alone.
-fn gauss_legendre_01_each<const N: usize>(f: impl Fn(f64) -> [f64; N], panels: usize) -> [f64; N] {
+/// `∫₀¹ f_i` of each of the `N` integrands `f` gives at once, by 16-point
+/// Gauss–Legendre on `panels` equal panels: integrands that share work take
+/// it once per node. `f` is given the node's index in the order the rule
+/// visits them (`0..16 * panels`, the same on every call) and the node.
+fn gauss_legendre_01_each<const N: usize>(
+    mut f: impl FnMut(usize, f64) -> [f64; N],
+    panels: usize,
+) -> [f64; N] {
     let h = 1.0 / panels as f64;
     let mut sum = [0.0; N];
     for p in 0..panels {
         let mid = (p as f64 + 0.5) * h;
-        for (x, w) in GL16_X.iter().zip(GL16_W) {
-            let (a, b) = (f(mid - 0.5 * h * x), f(mid + 0.5 * h * x));
+        for (j, (x, w)) in GL16_X.iter().zip(GL16_W).enumerate() {
+            let node = 16 * p + 2 * j;
+            let a = f(node, mid - 0.5 * h * x);
+            let b = f(node + 1, mid + 0.5 * h * x);
             for i in 0..N {
                 sum[i] += w * (a[i] + b[i]);
             }
@@ -502,17 +558,19 @@ fn yield_free_profile_alpha(n: f64) -> f64 {
 /// profile (`I_1` is `v̄` over the plug velocity), `τ_w > τy`.
 fn profile_moments(ty: f64, n: f64, tw: f64) -> (f64, f64) {
     let xp = if ty > 0.0 { ty / tw } else { 0.0 };
-    let p = 1.0 / n + 1.0;
-    // Both moments in one pass over the nodes: `s^p` once per node (the
-    // harness's hottest line on a yield-stress mud).
-    let [g1, g3] = gauss_legendre_01_each(
-        |s| {
-            let shape = 1.0 - s.powf(p);
-            let r = xp + (1.0 - xp) * s;
-            [shape * r, shape.powi(3) * r]
-        },
-        4,
-    );
+    const PANELS: usize = 4;
+    // Both moments in one pass over the nodes, with `s^p` kept per `n` (it
+    // was the harness's hottest line on a yield-stress mud).
+    let [g1, g3] = node_powers(&PROFILE_NODE_POWERS, PANELS, 1.0 / n + 1.0, |s_pow| {
+        gauss_legendre_01_each(
+            |i, s| {
+                let shape = 1.0 - s_pow[i];
+                let r = xp + (1.0 - xp) * s;
+                [shape * r, shape.powi(3) * r]
+            },
+            PANELS,
+        )
+    });
     let moment = |integral: f64| xp * xp + 2.0 * (1.0 - xp) * integral;
     (moment(g1), moment(g3))
 }
