@@ -24,9 +24,11 @@
 //! mud (`SWEEP_ONLY=helical-yield`; `docs/sweep-helical-yield.csv`).
 //!
 //! `SWEEP_FAST_FINISH=0` runs the Marsh half with the finish of the fills
-//! as it was before `fill_finish_fast` (issue 17's "before").
+//! as it was before `fill_finish_fast` (issue 17's "before"), and writes
+//! `docs/sweep-marsh-without-fast-finish.csv` and `.svg` instead.
 //!
-//! `cargo bench -p rheo-core --bench sweep` (about 4 min on 2 cores);
+//! `cargo bench -p rheo-core --bench sweep` (on the 2-core dev VM the Marsh
+//! half took 21 min on 2026-12-18, the helical half 3-4 min when last run);
 //! `SWEEP_SEEDS=4 cargo bench -p rheo-core --bench sweep` for a quick look.
 
 mod svg;
@@ -184,8 +186,14 @@ fn marsh_config(scene: &Scene, s: &MarshSetting) -> StationConfig {
     cfg.gas_check_s = s.settle_s;
     // `SWEEP_FAST_FINISH=0`: the finish as before `fill_finish_fast` (the
     // chart's "before").
-    cfg.fill_finish_fast = std::env::var("SWEEP_FAST_FINISH").map_or(true, |v| v != "0");
+    cfg.fill_finish_fast = fast_finish();
     cfg
+}
+
+/// `SWEEP_FAST_FINISH=0` turns `fill_finish_fast` off (the chart's
+/// "before"); anything else, or nothing, leaves it on.
+fn fast_finish() -> bool {
+    std::env::var("SWEEP_FAST_FINISH").map_or(true, |v| v != "0")
 }
 
 fn marsh_scene(fluid: &str, s: &MarshSetting, seed: u64) -> Scene {
@@ -642,7 +650,21 @@ fn main() {
             );
             r.out.csv_errors(&mut csv);
         }
-        std::fs::write(docs.join("sweep-marsh.csv"), csv).expect("write docs/sweep-marsh.csv");
+        // The "before" of the fast finish goes beside the chart, not over it.
+        let (stem, title) = if fast_finish() {
+            (
+                "sweep-marsh",
+                "Marsh funnel: 95th-percentile error against cycle period",
+            )
+        } else {
+            (
+                "sweep-marsh-without-fast-finish",
+                "Marsh funnel, fast finish off: 95th-percentile error against cycle period",
+            )
+        };
+        let csv_path = docs.join(format!("{stem}.csv"));
+        std::fs::write(&csv_path, csv)
+            .unwrap_or_else(|e| panic!("write {}: {e}", csv_path.display()));
 
         // The recommendation for each LS17 height (a rig's, not a config's),
         // the slowest fluid's period deciding.
@@ -688,7 +710,7 @@ fn main() {
             }
         }
         let svg = chart(
-            "Marsh funnel: 95th-percentile error against cycle period",
+            title,
             &[
                 "viscosity at 511 1/s (%)",
                 "n (absolute)",
@@ -701,7 +723,9 @@ fn main() {
             &MARSH_TARGETS,
             &highlight,
         );
-        std::fs::write(docs.join("sweep-marsh.svg"), svg).expect("write docs/sweep-marsh.svg");
+        let svg_path = docs.join(format!("{stem}.svg"));
+        std::fs::write(&svg_path, svg)
+            .unwrap_or_else(|e| panic!("write {}: {e}", svg_path.display()));
         let d = StationConfig::default();
         let default = MarshSetting {
             ls17_m: 0.12,
