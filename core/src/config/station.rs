@@ -426,9 +426,11 @@ impl Default for StationConfig {
             tank_area_m2: 5.0e-3,
             tank_area_rel_std: 0.0,
             // Four steps spaced geometrically, 3 s of steady data each: the
-            // fastest setting of the sweep (docs/sweep-marsh.csv) that keeps
+            // fastest setting of the sweep (docs/sweep-marsh.csv) that kept
             // every error within 80 % of its target for water, oil and two
-            // muds (README, "Measurement period against accuracy").
+            // muds when it was first made; in its 2026-12-18 rerun water's
+            // viscosity p95 is 1.01 % against 1 % (README, "Measurement
+            // period against accuracy").
             fill_steps_pa: vec![10e3, 16e3, 25e3, 40e3],
             step_plan: crate::step_plan::StepPlanMode::Adaptive,
             fill_finish_pa: None,
