@@ -84,27 +84,30 @@ pub fn http_speed_problem(speed: f64) -> Option<String> {
     })
 }
 
-/// The longest step of simulated time [`pace_clock`] moves the clock by at
-/// once: well under the loop's stall bound (`run::LOOP_STALL_MIN`, 250 ms),
-/// so that a timer fired by a step is never late enough to look like a
-/// stalled loop.
-const PACE_STEP: Duration = Duration::from_millis(50);
-
 /// `rheod demo --http --speed X`: move tokio's paused clock (the runtime is
 /// built with `start_paused`) on at `speed` times the wall clock, forever,
 /// so that the station loop, the simulated rigs and the service, which all
 /// sleep on that clock, run `speed` times real time. The wall time passes in
 /// a blocking task, which keeps the paused clock from auto-advancing (tokio
-/// does not jump to the next timer while one runs); the clock is then moved
-/// in steps of at most [`PACE_STEP`], each letting the tasks whose timers it
-/// fired run before the next. `speed` is in [`SPEED_MIN`]..=
-/// [`HTTP_SPEED_MAX`] (see [`http_speed_problem`]).
+/// does not jump to the next timer while one runs). The clock is then
+/// brought up to the wall clock's simulated time by sleeping until it:
+/// tokio auto-advances from timer to timer, and at each one every task it
+/// woke runs until the runtime is idle before the next, as in the harness.
+///
+/// So a chain of reactions (level sensor 17's frame, the station's command
+/// to close the inlet valves, the plant's valves) completes at the
+/// simulated instant it started, at any speed. Moving the clock by
+/// `tokio::time::advance` instead let a task run only once per step: the
+/// chain lagged by steps, and at 100 times real time the first fill of
+/// `mud-power-law` ran past level 14's high-high and faulted.
+/// `speed` is in [`SPEED_MIN`]..=[`HTTP_SPEED_MAX`] (see
+/// [`http_speed_problem`]).
 pub async fn pace_clock(speed: f64) {
-    let wall_nap = PACE_STEP
+    let wall_nap = Duration::from_millis(50)
         .div_f64(speed.max(SPEED_MIN))
         .clamp(Duration::from_millis(1), Duration::from_millis(10));
     let wall0 = Instant::now();
-    let mut advanced = Duration::ZERO;
+    let sim0 = tokio::time::Instant::now();
     loop {
         if tokio::task::spawn_blocking(move || std::thread::sleep(wall_nap))
             .await
@@ -115,12 +118,9 @@ pub async fn pace_clock(speed: f64) {
         }
         // Bounded speed: the simulated time of any wall time a demo runs
         // fits a Duration (100 × 2^64 s would not, centuries from now).
-        let target = wall0.elapsed().mul_f64(speed);
-        while advanced < target {
-            let step = (target - advanced).min(PACE_STEP);
-            tokio::time::advance(step).await;
-            advanced += step;
-        }
+        // Absolute, so the timer wheel's rounding to the millisecond never
+        // accumulates.
+        tokio::time::sleep_until(sim0 + wall0.elapsed().mul_f64(speed)).await;
     }
 }
 
