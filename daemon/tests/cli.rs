@@ -980,3 +980,46 @@ fn demo_http_speed_runs_the_service_faster_than_real_time() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `demo --http --scene S` configures the Marsh station for S's rig, as the
+/// demo without --http does: the built-in config is quick-oil's small rig
+/// (level 14's high-high at 90 mm), and with it the reference rig's
+/// `mud-power-law` (LS17 at 120 mm) filled past high-high in its first
+/// fill and faulted, at any speed. Its first cycle must finish without a
+/// fault.
+#[test]
+fn demo_http_with_a_scene_configures_the_station_for_its_rig() {
+    use std::io::BufRead;
+    let dir = scratch("http-scene");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_rheod"))
+        .args([
+            "demo",
+            "--http=127.0.0.1:0",
+            "--scene=mud-power-law",
+            "--speed=100",
+            "--data-dir",
+        ])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut seen = Vec::new();
+    let mut cycle = None;
+    for line in std::io::BufReader::new(stdout).lines() {
+        let Ok(line) = line else { break };
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        seen.push(line);
+        if v["station"] == "marsh-1" && (v["event"] == "fault" || v["record"] == "cycle") {
+            cycle = Some(v);
+            break;
+        }
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let v = cycle.unwrap_or_else(|| panic!("no cycle and no fault: {seen:#?}"));
+    assert_eq!(v["record"], "cycle", "{v}");
+    assert!(v["viscosity_pa_s"].as_f64().is_some(), "{v}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

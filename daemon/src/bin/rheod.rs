@@ -361,19 +361,6 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
             .clone()
             .unwrap_or_else(|| std::env::temp_dir().join("rheod-demo")),
     );
-    // The command line's values pass the same validator as the file's.
-    let origin = a.config.as_ref().map_or_else(
-        || "the built-in demo config".to_string(),
-        |p| p.display().to_string(),
-    );
-    let origin = origin.as_str();
-    let mut problems = rheod::service::check::problems(&cfg);
-    if problems.is_empty() {
-        problems = rheod::service::check::environment_problems(&cfg);
-    }
-    if !problems.is_empty() {
-        return Err(problems_message(origin, &problems));
-    }
     let marsh_scene =
         demo::load_scene(a.scene.as_deref().unwrap_or("quick-oil")).map_err(|e| e.to_string())?;
     let helical_scene = demo::load_scene(a.helical_scene.as_deref().unwrap_or("quick-helical"))
@@ -391,6 +378,42 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
             "--helical-scene {}: a Marsh-funnel scene; the helical station needs a helical-channel scene (give it with --scene)",
             helical_scene.name
         ));
+    }
+    if a.config.is_none() {
+        // The built-in config is quick-oil's and quick-helical's rigs: a
+        // scene named on the command line brings its own rig (another
+        // LS17 height, tube, channel), so its stations are configured for
+        // it as `rheod demo --scene` does without --http. Otherwise the
+        // reference rig's mud filled past quick-oil's high-high level 14.
+        if a.scene.is_some() {
+            for m in &mut cfg.marsh {
+                *m = rheo_core::StationConfig {
+                    name: std::mem::take(&mut m.name),
+                    ..rheo_core::harness::station_config_for(&marsh_scene, m.slot)
+                };
+            }
+        }
+        if a.helical_scene.is_some() {
+            for h in &mut cfg.helical {
+                *h = rheo_core::helical::HelicalConfig {
+                    name: std::mem::take(&mut h.name),
+                    ..rheo_core::harness::helical_config_for(&helical_scene, h.slot)
+                };
+            }
+        }
+    }
+    // The command line's values pass the same validator as the file's.
+    let origin = a.config.as_ref().map_or_else(
+        || "the built-in demo config".to_string(),
+        |p| p.display().to_string(),
+    );
+    let origin = origin.as_str();
+    let mut problems = rheod::service::check::problems(&cfg);
+    if problems.is_empty() {
+        problems = rheod::service::check::environment_problems(&cfg);
+    }
+    if !problems.is_empty() {
+        return Err(problems_message(origin, &problems));
     }
     let (set, mut rt) = stations_and_runtime(&cfg)?;
     if speed != 1.0 {
