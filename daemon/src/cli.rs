@@ -121,12 +121,13 @@ pub struct DemoArgs {
     #[arg(long, value_name = "ADDR")]
     pub http: Option<String>,
     /// A built-in scene's name or a scene file (with --http: the Marsh
-    /// station's, default quick-oil; without --config its station is
-    /// configured for the scene's rig).
+    /// station's, default quick-oil; without --config, another scene's
+    /// station is configured for that scene's rig).
     #[arg(long, value_name = "NAME|FILE")]
     pub scene: Option<String>,
     /// With --http: the helical station's scene (default quick-helical;
-    /// without --config its station is configured for the scene's channel).
+    /// without --config, another scene's station is configured for that
+    /// scene's channel).
     #[arg(long, value_name = "NAME|FILE", requires = "http")]
     pub helical_scene: Option<String>,
     /// With --http: the config (default: deploy/rheod-sim.toml, built in).

@@ -97,9 +97,9 @@ pub fn http_speed_problem(speed: f64) -> Option<String> {
 /// So a chain of reactions (level sensor 17's frame, the station's command
 /// to close the inlet valves, the plant's valves) completes at the
 /// simulated instant it started, at any speed. Moving the clock by
-/// `tokio::time::advance` instead let a task run only once per step: the
-/// chain lagged by steps, and at 100 times real time the first fill of
-/// `mud-power-law` ran past level 14's high-high and faulted.
+/// `tokio::time::advance` in 50-ms steps instead let a task run only once
+/// per step: the chain lagged by steps, and the instants were off the
+/// harness's (the first fill began at 2.2088707 s, not 2.18 s).
 /// `speed` is in [`SPEED_MIN`]..=[`HTTP_SPEED_MAX`] (see
 /// [`http_speed_problem`]).
 pub async fn pace_clock(speed: f64) {

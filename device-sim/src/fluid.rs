@@ -416,8 +416,9 @@ fn sheared_integral(ty: f64, tw: f64, k: f64, n: f64) -> f64 {
 const MAX_NODES: usize = 64;
 
 /// `s^p` at every node of [`gauss_legendre_01_each`]'s rule on some panels,
-/// in its order, for one exponent `p` (its bits the key).
-type NodePowers = std::cell::RefCell<Option<(u64, [f64; MAX_NODES])>>;
+/// in its order, for one exponent `p`: the key is the exponent's bits and
+/// the number of panels.
+type NodePowers = std::cell::RefCell<Option<((u64, usize), [f64; MAX_NODES])>>;
 
 thread_local! {
     /// [`sheared_integral`]'s `u^(2/n)`.
@@ -428,8 +429,9 @@ thread_local! {
 
 /// Runs `f` with `s_i^exponent` at the nodes of the rule on `panels`
 /// panels, computed (by `powf`, so bit for bit what the integrand would
-/// compute) only when the exponent differs from the last one this cache
-/// saw: a scene's temperature moves `n` between steps, never within a solve.
+/// compute) only when the exponent or the panels differ from the last ones
+/// this cache saw: a scene's temperature moves `n` between steps, never
+/// within a solve. `f` must not use the same cache (it is borrowed).
 fn node_powers<R>(
     cache: &'static std::thread::LocalKey<NodePowers>,
     panels: usize,
@@ -438,10 +440,11 @@ fn node_powers<R>(
 ) -> R {
     let count = 16 * panels;
     debug_assert!(count <= MAX_NODES);
+    let key = (exponent.to_bits(), panels);
     cache.with(|cell| {
         let mut slot = cell.borrow_mut();
         let powers = match &mut *slot {
-            Some((bits, powers)) if *bits == exponent.to_bits() => powers,
+            Some((k, powers)) if *k == key => powers,
             other => {
                 let mut powers = [0.0; MAX_NODES];
                 gauss_legendre_01_each(
@@ -451,7 +454,7 @@ fn node_powers<R>(
                     },
                     panels,
                 );
-                &mut other.insert((exponent.to_bits(), powers)).1
+                &mut other.insert((key, powers)).1
             }
         };
         f(&powers[..count])

@@ -308,6 +308,11 @@ fn environment_check(origin: &str, cfg: &RunConfig) -> Result<(), String> {
 /// The config `rheod demo --http` runs when not given one.
 #[cfg(feature = "sim")]
 const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
+/// The scenes [`DEMO_CONFIG`]'s stations are tuned for: `demo --http`'s
+/// defaults, and the scenes whose stations keep its tables.
+const DEMO_MARSH_SCENE: &str = "quick-oil";
+/// See [`DEMO_MARSH_SCENE`].
+const DEMO_HELICAL_SCENE: &str = "quick-helical";
 
 /// `rheod demo --http ADDR`: the service — the same loop, store and
 /// endpoints as `rheod run` — against the simulated rig on an in-process bus.
@@ -361,9 +366,9 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
             .clone()
             .unwrap_or_else(|| std::env::temp_dir().join("rheod-demo")),
     );
-    let marsh_scene =
-        demo::load_scene(a.scene.as_deref().unwrap_or("quick-oil")).map_err(|e| e.to_string())?;
-    let helical_scene = demo::load_scene(a.helical_scene.as_deref().unwrap_or("quick-helical"))
+    let marsh_scene = demo::load_scene(a.scene.as_deref().unwrap_or(DEMO_MARSH_SCENE))
+        .map_err(|e| e.to_string())?;
+    let helical_scene = demo::load_scene(a.helical_scene.as_deref().unwrap_or(DEMO_HELICAL_SCENE))
         .map_err(|e| e.to_string())?;
     // Each station kind needs its own rig: a helical scene under a Marsh
     // station would answer none of its commands.
@@ -379,34 +384,42 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
             helical_scene.name
         ));
     }
-    if a.config.is_none() {
-        // The built-in config is quick-oil's and quick-helical's rigs: a
-        // scene named on the command line brings its own rig (another
-        // LS17 height, tube, channel), so its stations are configured for
-        // it as `rheod demo --scene` does without --http. Otherwise the
-        // reference rig's mud filled past quick-oil's high-high level 14.
-        if a.scene.is_some() {
-            for m in &mut cfg.marsh {
-                *m = rheo_core::StationConfig {
-                    name: std::mem::take(&mut m.name),
-                    ..rheo_core::harness::station_config_for(&marsh_scene, m.slot)
-                };
-            }
+    // The built-in config is tuned for quick-oil's and quick-helical's
+    // rigs: another scene named on the command line brings its own rig
+    // (another LS17 height, tube, channel), so its stations are configured
+    // for it as `rheod demo --scene` does without --http. Otherwise the
+    // reference rig's mud filled past quick-oil's high-high level 14.
+    let own_marsh = a.config.is_none() && marsh_scene.name != DEMO_MARSH_SCENE;
+    let own_helical = a.config.is_none() && helical_scene.name != DEMO_HELICAL_SCENE;
+    if own_marsh {
+        for m in &mut cfg.marsh {
+            *m = rheo_core::StationConfig {
+                name: std::mem::take(&mut m.name),
+                ..rheo_core::harness::station_config_for(&marsh_scene, m.slot)
+            };
         }
-        if a.helical_scene.is_some() {
-            for h in &mut cfg.helical {
-                *h = rheo_core::helical::HelicalConfig {
-                    name: std::mem::take(&mut h.name),
-                    ..rheo_core::harness::helical_config_for(&helical_scene, h.slot)
-                };
-            }
+    }
+    if own_helical {
+        for h in &mut cfg.helical {
+            *h = rheo_core::helical::HelicalConfig {
+                name: std::mem::take(&mut h.name),
+                ..rheo_core::harness::helical_config_for(&helical_scene, h.slot)
+            };
         }
     }
     // The command line's values pass the same validator as the file's.
-    let origin = a.config.as_ref().map_or_else(
-        || "the built-in demo config".to_string(),
-        |p| p.display().to_string(),
-    );
+    let origin = match &a.config {
+        Some(p) => p.display().to_string(),
+        None => {
+            let mut from = "the built-in demo config".to_string();
+            for (own, scene) in [(own_marsh, &marsh_scene), (own_helical, &helical_scene)] {
+                if own {
+                    from += &format!(", a station configured for scene {}", scene.name);
+                }
+            }
+            from
+        }
+    };
     let origin = origin.as_str();
     let mut problems = rheod::service::check::problems(&cfg);
     if problems.is_empty() {
