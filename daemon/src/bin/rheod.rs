@@ -310,8 +310,10 @@ fn environment_check(origin: &str, cfg: &RunConfig) -> Result<(), String> {
 const DEMO_CONFIG: &str = include_str!("../../../deploy/rheod-sim.toml");
 /// The scenes [`DEMO_CONFIG`]'s stations are tuned for: `demo --http`'s
 /// defaults, and the scenes whose stations keep its tables.
+#[cfg(feature = "sim")]
 const DEMO_MARSH_SCENE: &str = "quick-oil";
 /// See [`DEMO_MARSH_SCENE`].
+#[cfg(feature = "sim")]
 const DEMO_HELICAL_SCENE: &str = "quick-helical";
 
 /// `rheod demo --http ADDR`: the service — the same loop, store and
