@@ -922,6 +922,19 @@ fn help_version_and_the_generated_completions_and_man_page() {
     assert!(rheod(&["completions", "tcsh"]).status.code() == Some(2));
 }
 
+/// `rheod demo ARGS --data-dir DIR`, its JSON lines on a pipe.
+fn spawn_demo(args: &[&str], dir: &std::path::Path) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_rheod"))
+        .arg("demo")
+        .args(args)
+        .arg("--data-dir")
+        .arg(dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Issue 16: `demo --http --speed X` runs the loop, the simulated rigs and
 /// the service at X times real time (tokio's clock, paced): the stations'
 /// clock in the records runs ahead of the wall clock by about X, far more
@@ -932,13 +945,7 @@ fn help_version_and_the_generated_completions_and_man_page() {
 fn demo_http_speed_runs_the_service_faster_than_real_time() {
     use std::io::BufRead;
     let dir = scratch("http-speed");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rheod"))
-        .args(["demo", "--http=127.0.0.1:0", "--speed=50", "--data-dir"])
-        .arg(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_demo(&["--http=127.0.0.1:0", "--speed=50"], &dir);
     let stdout = child.stdout.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
@@ -991,19 +998,10 @@ fn demo_http_speed_runs_the_service_faster_than_real_time() {
 fn demo_http_with_a_scene_configures_the_station_for_its_rig() {
     use std::io::BufRead;
     let dir = scratch("http-scene");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_rheod"))
-        .args([
-            "demo",
-            "--http=127.0.0.1:0",
-            "--scene=mud-power-law",
-            "--speed=100",
-            "--data-dir",
-        ])
-        .arg(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_demo(
+        &["--http=127.0.0.1:0", "--scene=mud-power-law", "--speed=100"],
+        &dir,
+    );
     let stdout = child.stdout.take().unwrap();
     let mut seen = Vec::new();
     let mut cycle = None;
