@@ -44,6 +44,11 @@ pub struct HelicalConfig {
     pub name: String,
     /// Bus slot (nodes 32·slot + 22, 23, 25, 27, 28).
     pub slot: u8,
+    /// The CAN interface this station's instruments are on; none: the
+    /// file's top-level `interface` (as a Marsh station's
+    /// [`crate::StationConfig::interface`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interface: Option<String>,
     /// Channel height `h`.
     pub height_m: f64,
     /// Channel width `b`.
@@ -118,6 +123,7 @@ impl Default for HelicalConfig {
         HelicalConfig {
             name: "helical-1".into(),
             slot: 0,
+            interface: None,
             height_m: 0.002,
             width_m: 0.008,
             length_m: 4.0,

@@ -1,5 +1,8 @@
-//! Several stations in one process, on one bus: frames are decoded once and
-//! routed by slot; outputs and deadlines are merged. Sans-I/O like [`Station`].
+//! Several stations in one process, on one bus or several: frames are
+//! decoded once and routed by (bus, slot); outputs and deadlines are merged,
+//! each frame to send tagged with its bus. Sans-I/O like [`Station`]: a bus
+//! is a [`BusId`], an index the shell maps to its interfaces; this module
+//! opens none and knows no interface's name.
 //! Every station is driven through [`StationCore`], whatever its kind; only
 //! what one kind alone has (a calibration, a yield-stress table) looks at
 //! the kind.
@@ -54,10 +57,40 @@ impl AnyStation {
     }
 }
 
-/// The stations of one bus.
+/// Which of the shell's CAN buses a station is on: an index into its list
+/// of interfaces (`RunConfig::interfaces`). A node id means one instrument
+/// only together with its bus: slot 0 on `can0` and slot 0 on `can1` are two
+/// stations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default)]
+pub struct BusId(usize);
+
+impl BusId {
+    /// The first (or only) bus.
+    pub const FIRST: BusId = BusId(0);
+
+    /// Bus `k` of the shell's list.
+    pub fn new(k: usize) -> Self {
+        BusId(k)
+    }
+
+    /// Its index in the shell's list.
+    pub fn index(self) -> usize {
+        self.0
+    }
+}
+
+/// The stations of one bus or several.
+///
+/// Contract (sans-I/O): frames come in through [`StationSet::handle_frame_on`]
+/// with the bus they were read from, and go out through
+/// [`StationSet::poll_routed`] with the bus to send them on; a set built by
+/// [`StationSet::from_stations`] has every station on [`BusId::FIRST`], where
+/// [`StationSet::handle_frame`] and [`StationSet::poll_output`] serve it.
 #[derive(Debug, Clone)]
 pub struct StationSet {
     stations: Vec<AnyStation>,
+    /// `buses[i]`: the bus of `stations[i]`.
+    buses: Vec<BusId>,
     next_output: usize,
     decode_errors: u64,
 }
@@ -72,23 +105,56 @@ impl StationSet {
         Self::from_stations(stations)
     }
 
-    /// A set of already built stations of either kind; each needs its own slot.
+    /// A set of already built stations of either kind, all on one bus
+    /// ([`BusId::FIRST`]); each needs its own slot.
     pub fn from_stations(stations: Vec<AnyStation>) -> Result<Self, ConfigError> {
-        let mut seen = Vec::new();
-        for s in &stations {
-            if seen.contains(&s.slot()) {
+        Self::on_buses(stations.into_iter().map(|s| (BusId::FIRST, s)).collect())
+    }
+
+    /// Stations of either kind, each on its bus; each needs a slot of its
+    /// own on its bus.
+    pub fn on_buses(stations: Vec<(BusId, AnyStation)>) -> Result<Self, ConfigError> {
+        let mut seen: Vec<(BusId, StationSlot)> = Vec::new();
+        for (bus, s) in &stations {
+            if seen.contains(&(*bus, s.slot())) {
                 return Err(ConfigError {
                     field: "slot",
-                    reason: format!("slot {} used by two stations", s.slot()),
+                    reason: format!(
+                        "slot {} on bus {} used by two stations",
+                        s.slot(),
+                        bus.index()
+                    ),
                 });
             }
-            seen.push(s.slot());
+            seen.push((*bus, s.slot()));
         }
+        let (buses, stations) = stations.into_iter().unzip();
         Ok(StationSet {
             stations,
+            buses,
             next_output: 0,
             decode_errors: 0,
         })
+    }
+
+    /// The bus of each station, in the order of [`StationSet::stations`].
+    pub fn buses(&self) -> &[BusId] {
+        &self.buses
+    }
+
+    /// How many buses the stations span (the highest [`BusId`] + 1; 1 for
+    /// an empty set).
+    pub fn bus_count(&self) -> usize {
+        self.buses.iter().map(|b| b.index() + 1).max().unwrap_or(1)
+    }
+
+    /// The stations on `bus`.
+    pub fn stations_on(&self, bus: BusId) -> impl Iterator<Item = &AnyStation> {
+        self.stations
+            .iter()
+            .zip(&self.buses)
+            .filter(move |(_, b)| **b == bus)
+            .map(|(s, _)| s)
     }
 
     /// Give station `k` of `configs` a start delay of `k · stagger_s`, so their
@@ -158,22 +224,39 @@ impl StationSet {
         self.decode_errors
     }
 
-    /// A frame from the bus. Returns the message it decoded to (the shell's
-    /// live readings use it: each frame is decoded once), `None` for a frame
-    /// that did not decode.
+    /// A frame from the first bus: [`StationSet::handle_frame_on`] with
+    /// [`BusId::FIRST`].
     pub fn handle_frame(&mut self, now: Duration, frame: &CanFrame) -> Option<Message> {
+        self.handle_frame_on(now, BusId::FIRST, frame)
+            .map(|(_, msg)| msg)
+    }
+
+    /// A frame read from `bus`. Returns the message it decoded to and the
+    /// index (in [`StationSet::stations`]) of the station it went to, if
+    /// any (the shell's live readings use it: each frame is decoded once);
+    /// `None` for a frame that did not decode.
+    pub fn handle_frame_on(
+        &mut self,
+        now: Duration,
+        bus: BusId,
+        frame: &CanFrame,
+    ) -> Option<(Option<usize>, Message)> {
         match Message::try_from(frame) {
             Ok(msg) => {
-                if let Some(node) = msg.node() {
-                    if let Some(s) = self.stations.iter_mut().find(|s| s.slot() == node.slot) {
-                        s.core_mut().handle_message(now, &msg);
-                    }
+                let to = msg.node().and_then(|node| {
+                    self.buses
+                        .iter()
+                        .zip(&self.stations)
+                        .position(|(b, s)| *b == bus && s.slot() == node.slot)
+                });
+                if let Some(i) = to {
+                    self.stations[i].core_mut().handle_message(now, &msg);
                 }
-                Some(msg)
+                Some((to, msg))
             }
             Err(e) => {
                 self.decode_errors += 1;
-                tracing::debug!(%frame, error = %e, "frame ignored");
+                tracing::debug!(%frame, bus = bus.index(), error = %e, "frame ignored");
                 None
             }
         }
@@ -205,10 +288,29 @@ impl StationSet {
         }
     }
 
+    /// `bus` went away: its stations to their safe state; the others, on
+    /// buses of their own, go on.
+    pub fn handle_bus_lost_on(&mut self, now: Duration, bus: BusId, state: &'static str) {
+        for (s, b) in self.stations.iter_mut().zip(&self.buses) {
+            if *b == bus {
+                s.core_mut().handle_bus_lost(now, state);
+            }
+        }
+    }
+
     /// The bus is back.
     pub fn handle_bus_restored(&mut self, now: Duration) {
         for s in &mut self.stations {
             s.core_mut().handle_bus_restored(now);
+        }
+    }
+
+    /// `bus` is back: its stations may start again.
+    pub fn handle_bus_restored_on(&mut self, now: Duration, bus: BusId) {
+        for (s, b) in self.stations.iter_mut().zip(&self.buses) {
+            if *b == bus {
+                s.core_mut().handle_bus_restored(now);
+            }
         }
     }
 
@@ -264,16 +366,122 @@ impl StationSet {
             .min()
     }
 
-    /// Next output of any station, taking the stations in turn.
+    /// Next output of any station, taking the stations in turn, for a set
+    /// on one bus (a frame's bus is dropped: [`StationSet::poll_routed`]
+    /// keeps it).
     pub fn poll_output(&mut self) -> Option<Output> {
+        self.poll_routed().map(|(_, o)| o)
+    }
+
+    /// Next output of any station, taking the stations in turn, with the
+    /// bus of the station it came from: a [`Output::Transmit`] goes on that
+    /// bus.
+    pub fn poll_routed(&mut self) -> Option<(BusId, Output)> {
         let n = self.stations.len();
         for _ in 0..n {
             let i = self.next_output % n;
             self.next_output = self.next_output.wrapping_add(1);
             if let Some(o) = self.stations[i].core_mut().poll_output() {
-                return Some(o);
+                return Some((self.buses[i], o));
             }
         }
         None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use protocol::{Component, NmtState, Node};
+
+    /// Two Marsh stations, both in slot 0: one on bus 0, one on bus 1.
+    fn two_buses() -> StationSet {
+        let on = |bus: usize, name: &str| {
+            let cfg = StationConfig {
+                name: name.into(),
+                ..StationConfig::default()
+            };
+            let s = Station::new(cfg, Duration::ZERO).expect("the default config is valid");
+            (BusId::new(bus), AnyStation::Marsh(Box::new(s)))
+        };
+        StationSet::on_buses(vec![on(0, "a"), on(1, "b")]).expect("a slot each per bus")
+    }
+
+    #[test]
+    fn one_slot_twice_on_one_bus_is_refused_and_on_two_buses_is_not() {
+        let s = |name: &str| {
+            let cfg = StationConfig {
+                name: name.into(),
+                ..StationConfig::default()
+            };
+            AnyStation::Marsh(Box::new(Station::new(cfg, Duration::ZERO).unwrap()))
+        };
+        let e = StationSet::on_buses(vec![(BusId::new(1), s("a")), (BusId::new(1), s("b"))])
+            .unwrap_err();
+        assert!(e.reason.contains("slot 0 on bus 1"), "{e}");
+        let set = two_buses();
+        assert_eq!(set.bus_count(), 2);
+        assert_eq!(
+            set.stations_on(BusId::new(1))
+                .map(|s| s.name())
+                .collect::<Vec<_>>(),
+            ["b"]
+        );
+    }
+
+    #[test]
+    fn a_frame_goes_to_the_station_of_its_bus_and_outputs_carry_theirs() {
+        let mut set = two_buses();
+        set.handle_command(Duration::ZERO, OperatorCommand::Start);
+        let mut on = [0usize; 2];
+        while let Some((bus, o)) = set.poll_routed() {
+            if matches!(o, Output::Transmit(_)) {
+                on[bus.index()] += 1;
+            }
+        }
+        assert!(
+            on[0] > 0 && on[0] == on[1],
+            "each station commands its own bus: {on:?}"
+        );
+        let heartbeat = Message::Heartbeat {
+            node: Node::new(StationSlot::new(0).unwrap(), Component::Gauge8),
+            state: NmtState::Operational,
+        }
+        .encode()
+        .unwrap();
+        let t = Duration::from_millis(10);
+        assert_eq!(
+            set.handle_frame_on(t, BusId::new(1), &heartbeat)
+                .map(|r| r.0),
+            Some(Some(1))
+        );
+        assert_eq!(
+            set.handle_frame_on(t, BusId::new(0), &heartbeat)
+                .map(|r| r.0),
+            Some(Some(0))
+        );
+        // A bus no station is on: decoded, for no station.
+        assert_eq!(
+            set.handle_frame_on(t, BusId::new(5), &heartbeat)
+                .map(|r| r.0),
+            Some(None)
+        );
+    }
+
+    #[test]
+    fn a_lost_bus_stops_its_own_stations_only() {
+        let mut set = two_buses();
+        set.handle_command(Duration::ZERO, OperatorCommand::Start);
+        while set.poll_routed().is_some() {}
+        set.handle_bus_lost_on(Duration::from_secs(1), BusId::new(1), "down");
+        let mut faults = Vec::new();
+        while let Some((bus, o)) = set.poll_routed() {
+            if let Output::Fault(f) = o {
+                faults.push((bus.index(), f.station.clone()));
+            }
+        }
+        assert_eq!(faults, [(1, "b".to_string())]);
+        assert_ne!(set.stations()[0].phase(), PhaseName::Faulted);
+        assert_eq!(set.stations()[1].phase(), PhaseName::Faulted);
     }
 }

@@ -201,6 +201,26 @@ fn remove(doc: &mut toml::Table, path: &[Segment]) -> Option<usize> {
     Some(last_key + 1)
 }
 
+/// Why `name` cannot be a network interface's name (Linux: 1–15 bytes, no
+/// `/`, no white space, not `.` or `..`); `None` if it can.
+pub fn interface_problem(name: &str) -> Option<String> {
+    if name.trim().is_empty() {
+        return Some("must name a CAN interface (can0, vcan0)".into());
+    }
+    if name.len() > 15 {
+        return Some(format!(
+            "{name:?} is {} bytes: an interface name has at most 15",
+            name.len()
+        ));
+    }
+    if name == "." || name == ".." || name.contains(|c: char| c == '/' || c.is_whitespace()) {
+        return Some(format!(
+            "{name:?} cannot be an interface name (no `/`, no white space)"
+        ));
+    }
+    None
+}
+
 /// Every problem of a parsed config that can be seen without the file
 /// system, each with its key path.
 pub fn problems(cfg: &RunConfig) -> Vec<Problem> {
@@ -212,11 +232,8 @@ pub fn problems(cfg: &RunConfig) -> Vec<Problem> {
 fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
     let mut out = Vec::new();
     let mut p = |key: String, reason: String| out.push(Problem { key, reason });
-    if cfg.interface.trim().is_empty() {
-        p(
-            "interface".into(),
-            "must name a CAN interface (can0, vcan0)".into(),
-        );
+    if let Some(why) = interface_problem(&cfg.interface) {
+        p("interface".into(), why);
     }
     if cfg.marsh.is_empty() && cfg.helical.is_empty() {
         p(
@@ -224,20 +241,29 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
             "no station: add a [[marsh]] or [[helical]] table".into(),
         );
     }
-    let mut slots: Vec<(u8, String)> = Vec::new();
+    // A slot is a range of node ids on one bus: unique per interface.
+    let mut slots: Vec<(String, u8, String)> = Vec::new();
     let mut names: Vec<(String, String)> = Vec::new();
-    let mut seen = |slot: u8, name: &str, at: String, p: &mut dyn FnMut(String, String)| {
-        if let Some((_, other)) = slots.iter().find(|(s, _)| *s == slot) {
+    let mut seen = |interface: Option<&str>,
+                    slot: u8,
+                    name: &str,
+                    at: String,
+                    p: &mut dyn FnMut(String, String)| {
+        if let Some(why) = interface.and_then(interface_problem) {
+            p(format!("{at}.interface"), why);
+        }
+        let on = interface.unwrap_or(&cfg.interface);
+        if let Some((_, _, other)) = slots.iter().find(|(i, s, _)| *i == on && *s == slot) {
             p(
                 format!("{at}.slot"),
                 format!(
-                    "slot {slot} (node ids {}–{}) is already used by {other}",
+                    "slot {slot} (node ids {}–{}) on {on} is already used by {other}",
                     32 * u32::from(slot),
                     32 * u32::from(slot) + 31
                 ),
             );
         } else {
-            slots.push((slot, at.clone()));
+            slots.push((on.to_string(), slot, at.clone()));
         }
         if let Some((_, other)) = names.iter().find(|(n, _)| n == name) {
             p(
@@ -256,7 +282,7 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
         for e in m.problems() {
             p(format!("{at}.{}", e.field), e.reason);
         }
-        seen(m.slot, &m.name, at, &mut p);
+        seen(m.interface.as_deref(), m.slot, &m.name, at, &mut p);
     }
     for (i, h) in cfg.helical.iter().enumerate() {
         let at = format!("helical[{i}]");
@@ -271,7 +297,7 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
                 other => p(at.clone(), other.to_string()),
             }
         }
-        seen(h.slot, &h.name, at, &mut p);
+        seen(h.interface.as_deref(), h.slot, &h.name, at, &mut p);
     }
     if let Some(a) = cfg.http.bind.filter(|a| !a.ip().is_loopback()) {
         tracing::warn!(bind = %a, "HTTP is not on loopback");
@@ -546,6 +572,46 @@ mod tests {
                 panic!("{f}: {e:?}");
             }
         }
+    }
+
+    #[test]
+    fn a_slot_is_unique_per_interface_and_interface_names_are_checked() {
+        // Slot 0 on the file's vcan0 and slot 0 on vcan1: two stations.
+        let cfg = check(
+            "interface = \"vcan0\"\n\
+             [[marsh]]\nname = \"a\"\nslot = 0\n\
+             [[marsh]]\nname = \"b\"\nslot = 0\ninterface = \"vcan1\"\n\
+             [[helical]]\nname = \"c\"\nslot = 1\ninterface = \"vcan1\"\n",
+        )
+        .expect("a slot each per interface");
+        assert_eq!(cfg.interfaces(), ["vcan0", "vcan1"]);
+        let set = cfg.stations(std::time::Duration::ZERO).unwrap();
+        let buses: Vec<usize> = set.buses().iter().map(|b| b.index()).collect();
+        assert_eq!(buses, [0, 1, 1]);
+        // Every station on its own interface: the file's is not opened.
+        let cfg = check("interface = \"vcan0\"\n[[marsh]]\nname = \"a\"\ninterface = \"can3\"\n")
+            .unwrap();
+        assert_eq!(cfg.interfaces(), ["can3"]);
+        // The same slot twice on one interface, named or by default.
+        let errs = check(
+            "interface = \"vcan0\"\n\
+             [[marsh]]\nname = \"a\"\nslot = 2\ninterface = \"vcan0\"\n\
+             [[helical]]\nname = \"c\"\nslot = 2\n\
+             [[marsh]]\nname = \"d\"\nslot = 1\ninterface = \"this-is-far-too-long\"\n\
+             [[marsh]]\nname = \"e\"\nslot = 3\ninterface = \"can 1\"\n",
+        )
+        .unwrap_err();
+        let keys: Vec<&str> = errs.iter().map(|e| e.key.as_str()).collect();
+        assert_eq!(
+            keys,
+            [
+                "marsh[1].interface",
+                "marsh[2].interface",
+                "helical[0].slot"
+            ],
+            "{errs:?}"
+        );
+        assert!(errs[2].reason.contains("on vcan0"), "{errs:?}");
     }
 }
 

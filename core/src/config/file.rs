@@ -10,7 +10,7 @@
 use super::station::{ConfigError, StationConfig};
 use crate::export::wits::WitsConfig;
 use crate::helical::{HelicalConfig, HelicalError, HelicalStation};
-use crate::multi::{AnyStation, StationSet};
+use crate::multi::{AnyStation, BusId, StationSet};
 use crate::station::Station;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
@@ -138,19 +138,49 @@ impl RunConfig {
 
     /// Build the stations at `now` (the helical ones build their duct tables
     /// here, before the bus opens).
+    /// Each station on the bus of [`RunConfig::interfaces`] its config
+    /// names (its `interface`, else the file's).
     pub fn stations(&self, now: Duration) -> Result<StationSet, RunConfigError> {
+        let interfaces = self.interfaces();
+        let bus_of = |own: &Option<String>| {
+            let name = own.as_deref().unwrap_or(&self.interface);
+            // `interfaces` lists every station's interface: found.
+            let k = interfaces.iter().position(|i| i == name).unwrap_or(0);
+            BusId::new(k)
+        };
         let mut all = Vec::new();
         for (index, m) in self.marsh.iter().enumerate() {
             let s = Station::new(m.clone(), now)
                 .map_err(|source| RunConfigError::Marsh { index, source })?;
-            all.push(AnyStation::Marsh(Box::new(s)));
+            all.push((bus_of(&m.interface), AnyStation::Marsh(Box::new(s))));
         }
         for (index, h) in self.helical.iter().enumerate() {
             let s = HelicalStation::new(h.clone(), now)
                 .map_err(|source| RunConfigError::Helical { index, source })?;
-            all.push(AnyStation::Helical(Box::new(s)));
+            all.push((bus_of(&h.interface), AnyStation::Helical(Box::new(s))));
         }
-        StationSet::from_stations(all).map_err(|e| RunConfigError::Stations(e.reason))
+        StationSet::on_buses(all).map_err(|e| RunConfigError::Stations(e.reason))
+    }
+
+    /// The CAN interfaces the stations are on, each once, in the order of
+    /// the stations (Marsh, then helical) that first name them: a
+    /// station's own `interface`, else the file's. An interface no station
+    /// is on is not opened. Bus `k` of the [`StationSet`] that
+    /// [`RunConfig::stations`] builds is the `k`-th.
+    pub fn interfaces(&self) -> Vec<String> {
+        let mut out: Vec<String> = Vec::new();
+        let own = self
+            .marsh
+            .iter()
+            .map(|m| &m.interface)
+            .chain(self.helical.iter().map(|h| &h.interface));
+        for i in own {
+            let name = i.as_deref().unwrap_or(&self.interface);
+            if !out.iter().any(|o| o == name) {
+                out.push(name.to_string());
+            }
+        }
+        out
     }
 }
 

@@ -116,6 +116,11 @@ pub struct StationConfig {
     pub name: String,
     /// Bus slot: node ids are `32 · slot + component number`.
     pub slot: u8,
+    /// The CAN interface this station's instruments are on (`can1`); none:
+    /// the file's top-level `interface`. A slot is unique per interface, so
+    /// one daemon drives four stations' slots on each of several buses.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interface: Option<String>,
     /// Measuring tube inner diameter `d`.
     pub tube_diameter_m: f64,
     /// Measuring tube length `l` between gauges 8 and 11.
@@ -415,6 +420,7 @@ impl Default for StationConfig {
         StationConfig {
             name: "marsh-1".into(),
             slot: 0,
+            interface: None,
             tube_diameter_m: 0.004,
             tube_length_m: 2.0,
             k_entrance: 0.3,
