@@ -1,7 +1,9 @@
 //! `rheod run`: the tokio shell around the station cores (after mini-redis).
 //!
-//! One task owns a [`StationSet`] and one [`Transport`] and `select!`s over
-//! the bus, the cores' next deadline and shutdown. Time is the monotonic clock
+//! One task owns a [`StationSet`] and its [`Buses`] (one [`Transport`] per
+//! CAN interface: a bus addresses four station slots, so a rig of more
+//! stations is several buses) and `select!`s over the buses, the cores'
+//! next deadline and shutdown. Time is the monotonic clock
 //! since start, handed to the cores as a [`Duration`]; the cores do no I/O.
 //! Every measurement, fault, phase change and bus state goes out as one JSON
 //! line. On shutdown every station is aborted to its safe state and the safe
@@ -23,7 +25,7 @@
 use crate::config::RunConfigError;
 pub use crate::config::{RunConfig, RunConfigExt};
 use protocol::Message;
-use rheo_core::multi::StationSet;
+use rheo_core::multi::{BusId, StationSet};
 use rheo_core::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
 use rheo_core::station::{OperatorCommand, Output};
 use serde::Serialize;
@@ -45,14 +47,136 @@ pub enum RunError {
     /// Writing stdout failed.
     #[error("writing output: {0}")]
     Io(#[from] std::io::Error),
+    /// The stations are on more buses than the loop was given.
+    #[error("the stations are on {stations} bus(es) but {given} interface(s) were opened")]
+    Buses {
+        /// Buses the stations span.
+        stations: usize,
+        /// Transports handed to the loop.
+        given: usize,
+    },
 }
 
-/// The kernel filters for a set of stations: their slots' nodes only.
+/// The kernel filters for the stations on the first bus: their slots' nodes
+/// only ([`receive_filters_on`] for another bus).
 pub fn receive_filters(set: &StationSet) -> Vec<Filter> {
-    set.stations()
-        .iter()
+    receive_filters_on(set, BusId::FIRST)
+}
+
+/// The kernel filters for the stations on `bus`: their slots' nodes only.
+pub fn receive_filters_on(set: &StationSet, bus: BusId) -> Vec<Filter> {
+    set.stations_on(bus)
         .map(|s| Filter::slot(s.slot()))
         .collect()
+}
+
+/// The CAN buses a loop drives: bus `k` (a [`BusId`]) is the `k`-th, with
+/// its interface's name. Receiving takes the buses in turn, so a busy bus
+/// does not keep another's frames waiting.
+#[derive(Debug)]
+pub struct Buses<T> {
+    buses: Vec<(String, T)>,
+    /// The bus polled first at the next receive.
+    first: usize,
+}
+
+impl<T: Transport> Buses<T> {
+    /// One bus, on `interface`.
+    pub fn one(interface: impl Into<String>, bus: T) -> Self {
+        Self::new(vec![(interface.into(), bus)])
+    }
+
+    /// Several buses, in the stations' [`BusId`] order.
+    pub fn new(buses: Vec<(String, T)>) -> Self {
+        Buses { buses, first: 0 }
+    }
+
+    /// How many.
+    pub fn len(&self) -> usize {
+        self.buses.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.buses.is_empty()
+    }
+
+    /// The interface of `bus` (`?` for one not opened).
+    pub fn interface(&self, bus: BusId) -> &str {
+        self.buses.get(bus.index()).map_or("?", |(n, _)| n.as_str())
+    }
+
+    /// Each bus's name and counters.
+    pub fn reports(&self) -> Vec<BusReport<'_>> {
+        self.buses
+            .iter()
+            .map(|(interface, t)| BusReport {
+                interface,
+                stats: t.stats(),
+            })
+            .collect()
+    }
+
+    /// Every bus's counters added up.
+    pub fn stats(&self) -> TransportStats {
+        total(&self.reports())
+    }
+
+    /// The next frame or state change of any bus, with its bus. Cancel-safe
+    /// as each [`Transport::recv`] is. No bus: never.
+    async fn recv(&mut self) -> (BusId, Result<BusEvent, TransportError>) {
+        if let [(_, only)] = self.buses.as_mut_slice() {
+            return (BusId::FIRST, only.recv().await);
+        }
+        if self.buses.is_empty() {
+            return std::future::pending().await;
+        }
+        let n = self.buses.len();
+        let first = self.first % n;
+        let (before, after) = self.buses.split_at_mut(first);
+        let waits: Vec<_> = after
+            .iter_mut()
+            .chain(before.iter_mut())
+            .map(|(_, t)| Box::pin(t.recv()))
+            .collect();
+        let (ev, k, _) = futures_util::future::select_all(waits).await;
+        let bus = (first + k) % n;
+        self.first = bus + 1;
+        (BusId::new(bus), ev)
+    }
+
+    /// Put `frame` on `bus`.
+    async fn send(&mut self, bus: BusId, frame: &protocol::CanFrame) -> Result<(), TransportError> {
+        match self.buses.get_mut(bus.index()) {
+            Some((_, t)) => t.send(frame).await,
+            // `run_stations` checks that every station's bus was opened.
+            None => Err(TransportError::Closed),
+        }
+    }
+}
+
+/// One bus's name and counters, as the loop hands them to [`Sink::tick`].
+#[derive(Debug, Clone, Copy)]
+pub struct BusReport<'a> {
+    /// Its interface (`can0`).
+    pub interface: &'a str,
+    /// Its transport's counters.
+    pub stats: TransportStats,
+}
+
+/// The counters of several buses added up.
+pub fn total(buses: &[BusReport<'_>]) -> TransportStats {
+    let mut t = TransportStats::default();
+    for b in buses {
+        let s = b.stats;
+        t.rx_frames += s.rx_frames;
+        t.tx_frames += s.tx_frames;
+        t.tx_retried += s.tx_retried;
+        t.tx_failed += s.tx_failed;
+        t.error_frames += s.error_frames;
+        t.losses += s.losses;
+    }
+    t
 }
 
 /// What a run did, when it ends.
@@ -84,10 +208,12 @@ pub enum LoopEvent<'a> {
         /// The clock zero, seconds since the Unix epoch.
         epoch_unix_s: f64,
     },
-    /// The CAN bus changed state (`down`, `bus_off`, `up`, …).
+    /// A CAN bus changed state (`down`, `bus_off`, `up`, …).
     Bus {
         /// Station clock, s.
         t_s: f64,
+        /// Its interface (`can0`).
+        interface: &'a str,
         /// The new state.
         state: BusState,
     },
@@ -139,18 +265,20 @@ pub trait Sink {
     /// fsync): the loop's frames and valve commands wait behind it. An
     /// error stops the loop (after the safe state).
     fn emit(&mut self, ev: LoopEvent<'_>) -> Result<(), RunError>;
-    /// A frame the stations were given, as they decoded it, at its
+    /// A frame that went to station `station` (its index in
+    /// [`StationSet::stations`]), as the stations decoded it, at its
     /// station-clock time (live readings for a status page). Called for
-    /// every frame: must not lock anything a reader holds. Default: ignored.
-    fn frame(&mut self, _now: Duration, _msg: &Message) {}
+    /// every such frame: must not lock anything a reader holds. Default:
+    /// ignored.
+    fn frame(&mut self, _now: Duration, _station: usize, _msg: &Message) {}
     /// Called about once a second from the loop with the stations' state
-    /// and the bus counters (the systemd watchdog, status, store retries).
-    /// Default: nothing.
+    /// and each bus's counters (the systemd watchdog, status, store
+    /// retries). Default: nothing.
     fn tick(
         &mut self,
         _set: &StationSet,
         _now: Duration,
-        _bus: TransportStats,
+        _buses: &[BusReport<'_>],
     ) -> Result<(), RunError> {
         Ok(())
     }
@@ -235,7 +363,8 @@ mod body {
     }
 
     #[derive(Serialize)]
-    pub struct Bus {
+    pub struct Bus<'a> {
+        pub interface: &'a str,
         pub state: &'static str,
     }
 
@@ -314,7 +443,19 @@ pub fn render_line(ev: LoopEvent<'_>, id: Option<i64>) -> serde_json::Result<Str
                 stations,
             },
         ),
-        LoopEvent::Bus { t_s, state } => event("bus", t_s, id, &body::Bus { state: state.tag() }),
+        LoopEvent::Bus {
+            t_s,
+            interface,
+            state,
+        } => event(
+            "bus",
+            t_s,
+            id,
+            &body::Bus {
+                interface,
+                state: state.tag(),
+            },
+        ),
         LoopEvent::LoopStalled {
             t_s,
             stalled_s,
@@ -482,17 +623,24 @@ async fn next_hb_table(
     }
 }
 
-/// Drive `set` over `bus` until `shutdown` completes, reporting to `sink`;
-/// operator commands arrive on `control` (none: only `opts.start`).
+/// Drive `set` over `buses` (bus `k` of the set on the `k`-th) until
+/// `shutdown` completes, reporting to `sink`; operator commands arrive on
+/// `control` (none: only `opts.start`).
 pub async fn run_stations<T: Transport>(
     mut set: StationSet,
-    mut bus: T,
+    mut bus: Buses<T>,
     opts: RunOptions,
     mut control: Option<tokio::sync::mpsc::Receiver<Control>>,
     shutdown: impl Future<Output = ()>,
     sink: &mut impl Sink,
 ) -> Result<RunSummary, RunError> {
     tokio::pin!(shutdown);
+    if set.bus_count() > bus.len() {
+        return Err(RunError::Buses {
+            stations: set.bus_count(),
+            given: bus.len(),
+        });
+    }
     let mut first = None;
     if opts.clock_from_first_frame {
         sink.emit(LoopEvent::Waiting)?;
@@ -500,8 +648,8 @@ pub async fn run_stations<T: Transport>(
             () = &mut shutdown => return Ok(RunSummary { bus: bus.stats(), ..RunSummary::default() }),
             ev = async {
                 loop {
-                    if let Ok(BusEvent::Frame(f, at)) = bus.recv().await {
-                        break (f, at);
+                    if let (b, Ok(BusEvent::Frame(f, at))) = bus.recv().await {
+                        break (b, f, at);
                     }
                 }
             } => first = Some(ev),
@@ -512,7 +660,7 @@ pub async fn run_stations<T: Transport>(
     } else {
         Duration::ZERO
     };
-    let mut clock = StationClock::new(first.and_then(|(_, at)| at), lead);
+    let mut clock = StationClock::new(first.and_then(|(_, _, at)| at), lead);
     let epoch = clock.epoch;
     let start = opts.start;
     let mut summary = RunSummary::default();
@@ -532,10 +680,10 @@ pub async fn run_stations<T: Transport>(
         // At the clock's zero, where the original run of a replay started too.
         set.handle_command(Duration::ZERO, OperatorCommand::Start);
     }
-    if let Some((f, at)) = first {
+    if let Some((b, f, at)) = first {
         let t = clock.frame_time(at);
-        if let Some(msg) = set.handle_frame(t, &f) {
-            sink.frame(t, &msg);
+        if let Some((Some(i), msg)) = set.handle_frame_on(t, b, &f) {
+            sink.frame(t, i, &msg);
         }
     }
     drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
@@ -575,7 +723,7 @@ pub async fn run_stations<T: Transport>(
             // stations' clock is not moved: `peek`).
             late = &mut woken => Wake::Late(late),
             () = &mut shutdown => Wake::Shutdown,
-            ev = bus.recv() => Wake::Bus(ev),
+            (b, ev) = bus.recv() => Wake::Bus(b, ev),
             c = next_control(&mut control) => Wake::Control(c),
             t = next_hb_table(&mut hb_tables) => Wake::HbTable(t),
             () = tokio::time::sleep_until(next_tick) => Wake::Tick,
@@ -612,43 +760,47 @@ pub async fn run_stations<T: Transport>(
                 drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
                 break;
             }
-            Wake::Bus(ev) => match ev {
+            Wake::Bus(b, ev) => match ev {
                 Ok(BusEvent::Frame(f, at)) => {
                     let t = clock.frame_time(at);
                     let c0 = std::time::Instant::now();
                     // Decoded once, by the stations; the sink gets what they read.
-                    let msg = set.handle_frame(t, &f);
+                    let routed = set.handle_frame_on(t, b, &f);
                     took = c0.elapsed();
-                    if let Some(msg) = &msg {
-                        sink.frame(t, msg);
+                    if let Some((Some(i), msg)) = &routed {
+                        sink.frame(t, *i, msg);
                     }
                 }
                 Ok(BusEvent::State(state)) => {
                     let t = clock.now();
-                    tracing::warn!(state = state.tag(), "CAN bus state");
+                    let interface = bus.interface(b);
+                    tracing::warn!(interface, state = state.tag(), "CAN bus state");
                     summary.bus_events += 1;
                     sink.emit(LoopEvent::Bus {
                         t_s: t.as_secs_f64(),
+                        interface,
                         state,
                     })?;
+                    // Only the stations on that bus: the others still reach
+                    // their instruments.
                     if state.is_lost() {
-                        set.handle_bus_lost(t, state.tag());
+                        set.handle_bus_lost_on(t, b, state.tag());
                     } else if state.is_restored() {
                         if summary.unsent_while_down > 0 {
                             tracing::warn!(
                                 frames = summary.unsent_while_down,
-                                "frames not sent while the bus was down"
+                                "frames not sent while a bus was down"
                             );
                             summary.unsent_while_down = 0;
                         }
-                        set.handle_bus_restored(t);
+                        set.handle_bus_restored_on(t, b);
                     }
                 }
                 Err(TransportError::Closed) => return Err(TransportError::Closed.into()),
                 Err(e) => {
                     // A socket error that is not the bus going away: say so and
                     // go on; a persistent one shows as silent instruments.
-                    tracing::error!(error = %e, "CAN receive");
+                    tracing::error!(interface = bus.interface(b), error = %e, "CAN receive");
                     tokio::time::sleep(Duration::from_millis(50)).await;
                 }
             },
@@ -695,7 +847,7 @@ pub async fn run_stations<T: Transport>(
             },
             Wake::Tick => {
                 next_tick = Instant::now() + TICK;
-                sink.tick(&set, clock.peek(), bus.stats())?;
+                sink.tick(&set, clock.peek(), &bus.reports())?;
             }
             Wake::Timer => {
                 let c0 = std::time::Instant::now();
@@ -830,8 +982,8 @@ enum Wake {
     Late(Duration),
     /// The shutdown future completed.
     Shutdown,
-    /// A frame, a bus state change or a receive error.
-    Bus(Result<BusEvent, TransportError>),
+    /// A frame, a bus state change or a receive error, and its bus.
+    Bus(BusId, Result<BusEvent, TransportError>),
     /// An operator command (`None`: the control channel closed).
     Control(Option<Control>),
     /// A yield-stress table (`None`: the table thread is done).
@@ -874,17 +1026,19 @@ async fn sleep_until(deadline: Option<Instant>) {
 /// Everything the cores want done: frames to the bus, reports to the sink.
 async fn drain<T: Transport>(
     set: &mut StationSet,
-    bus: &mut T,
+    bus: &mut Buses<T>,
     now: Duration,
     sink: &mut impl Sink,
     summary: &mut RunSummary,
 ) -> Result<(), RunError> {
-    while let Some(o) = set.poll_output() {
+    while let Some((b, o)) = set.poll_routed() {
         match o {
-            Output::Transmit(f) => match bus.send(&f).await {
+            Output::Transmit(f) => match bus.send(b, &f).await {
                 Ok(()) => {}
                 Err(TransportError::Down) => summary.unsent_while_down += 1,
-                Err(e) => tracing::warn!(frame = %f, error = %e, "frame not sent"),
+                Err(e) => {
+                    tracing::warn!(interface = bus.interface(b), frame = %f, error = %e, "frame not sent")
+                }
             },
             Output::Record(r) => {
                 summary.records += 1;
@@ -936,7 +1090,7 @@ mod tests {
         };
         rt.block_on(run_stations(
             set,
-            bus,
+            Buses::one("vcan0", bus),
             RunOptions::default(),
             None,
             shutdown,
@@ -1055,7 +1209,7 @@ mod tests {
                 &mut self,
                 _set: &StationSet,
                 _now: Duration,
-                _bus: TransportStats,
+                _buses: &[BusReport<'_>],
             ) -> Result<(), RunError> {
                 let first = {
                     let mut seen = self.0.lock().unwrap();

@@ -454,7 +454,7 @@ fn run_pipeline(name: &str, commit_delay: Duration) -> PipelineRun {
             &cfg,
             store,
             set,
-            station_ep,
+            rheod::run::Buses::one("vcan0", station_ep),
             rheod::run::RunOptions {
                 start: true,
                 ..Default::default()

@@ -7,7 +7,7 @@ use device_sim::live::run_plant;
 use device_sim::{Plant, Scene};
 use protocol::StationSlot;
 use rheod::config::RunConfigExt as _;
-use rheod::run::{receive_filters, run_stations, JsonLines, RunConfig};
+use rheod::run::{receive_filters, receive_filters_on, run_stations, Buses, JsonLines, RunConfig};
 use serde_json::Value;
 use std::cell::RefCell;
 use std::io::Write;
@@ -89,7 +89,7 @@ async fn wired<Fut: std::future::Future<Output = ()>>(
     let mut sink = JsonLines::new(&mut out);
     let station = run_stations(
         set,
-        station_end,
+        Buses::one("vcan0", station_end),
         opts,
         None,
         async {
@@ -195,4 +195,147 @@ async fn bus_off_trips_and_a_controller_restart_resumes() {
     assert_eq!(states, ["error_passive", "bus_off", "restarted"]);
     let cycle = values.iter().find(|v| v["record"] == "cycle").unwrap();
     assert_eq!(cycle["flags"], serde_json::json!([]));
+}
+
+/// One loop on two buses: a Marsh station in slot 0 of each (the same node
+/// ids), each bus with its own simulated rig, the second rig's oil twice as
+/// viscous. Each station measures its own rig's oil (a frame routed by slot
+/// alone would mix the two), and an outage of the second bus stops its
+/// station only: the first goes on measuring through it.
+#[tokio::test(flavor = "current_thread", start_paused = true)]
+async fn one_loop_on_two_buses_routes_by_bus_and_an_outage_stops_its_stations_only() {
+    let mut cfg = marsh_only();
+    let mut second = cfg.marsh[0].clone();
+    second.name = "marsh-b".into();
+    second.interface = Some("vcan1".into());
+    cfg.marsh.push(second);
+    assert_eq!(cfg.interfaces(), ["vcan0", "vcan1"]);
+    let set = cfg.stations(Duration::ZERO).unwrap();
+    let slot0 = StationSlot::new(0).unwrap();
+    let oil = Scene::load("quick-oil").unwrap();
+    let mut thick = oil.clone();
+    thick.fluid.rheology = device_sim::fluid::Rheology::Newtonian {
+        viscosity_pa_s: 0.04,
+    };
+    let buses = [MemoryBus::new(), MemoryBus::new()];
+    let station_ends = Buses::new(
+        cfg.interfaces()
+            .into_iter()
+            .zip(&buses)
+            .enumerate()
+            .map(|(k, (i, b))| {
+                let filters = receive_filters_on(&set, rheo_core::multi::BusId::new(k));
+                assert_eq!(filters.len(), 1, "one station on each bus");
+                (i, b.endpoint(&filters))
+            })
+            .collect(),
+    );
+    let (stop_station, station_stopped) = tokio::sync::oneshot::channel::<()>();
+    let (stop_plants, plants_stopped) = tokio::sync::watch::channel(false);
+    let plant_on = |bus: &MemoryBus, scene: &Scene| {
+        let mut stopped = plants_stopped.clone();
+        run_plant(
+            Plant::new(scene, &[slot0]),
+            bus.endpoint(&[Filter::slot(slot0), Filter::NMT]),
+            async move {
+                let _ = stopped.changed().await;
+            },
+            || {},
+        )
+    };
+    let lines = Lines::default();
+    let mut out = lines.clone();
+    let opts = rheod::run::RunOptions {
+        start: true,
+        ..rheod::run::RunOptions::default()
+    };
+    let mut sink = JsonLines::new(&mut out);
+    let station = run_stations(
+        set,
+        station_ends,
+        opts,
+        None,
+        async {
+            let _ = station_stopped.await;
+        },
+        &mut sink,
+    );
+    let cycles_of = |l: &Lines, name: &str| {
+        l.values()
+            .iter()
+            .filter(|v| v["record"] == "cycle" && v["station"] == name)
+            .count()
+    };
+    let second_bus = buses[1].clone();
+    let probe = lines.clone();
+    let control = async move {
+        assert!(
+            wait_for(&probe, 120, |l| cycles_of(l, "marsh-1") >= 1
+                && cycles_of(l, "marsh-b") >= 1)
+            .await,
+            "a cycle on each bus"
+        );
+        let before = cycles_of(&probe, "marsh-1");
+        second_bus.set_up(false);
+        // Long enough for the first station to finish another cycle.
+        assert!(
+            wait_for(&probe, 120, |l| cycles_of(l, "marsh-1") > before).await,
+            "the first bus's station measures through the second's outage"
+        );
+        second_bus.set_up(true);
+        let after = cycles_of(&probe, "marsh-b");
+        assert!(
+            wait_for(&probe, 120, |l| cycles_of(l, "marsh-b") > after).await,
+            "the second bus's station measures again once its bus is back"
+        );
+        let _ = stop_station.send(());
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let _ = stop_plants.send(true);
+    };
+    let (summary, a, b, ()) = tokio::join!(
+        station,
+        plant_on(&buses[0], &oil),
+        plant_on(&buses[1], &thick),
+        control
+    );
+    summary.unwrap();
+    a.unwrap();
+    b.unwrap();
+    let values = lines.values();
+    let faults: Vec<(&Value, &Value)> = values
+        .iter()
+        .filter(|v| v["event"] == "fault")
+        .map(|v| (&v["station"], &v["interlock"]))
+        .collect();
+    assert_eq!(
+        faults,
+        [(&Value::from("marsh-b"), &Value::from("bus_lost"))]
+    );
+    let bus_events: Vec<(&Value, &Value)> = values
+        .iter()
+        .filter(|v| v["event"] == "bus")
+        .map(|v| (&v["interface"], &v["state"]))
+        .collect();
+    assert_eq!(
+        bus_events,
+        [
+            (&Value::from("vcan1"), &Value::from("down")),
+            (&Value::from("vcan1"), &Value::from("up"))
+        ]
+    );
+    for (name, truth_pa_s) in [("marsh-1", 0.02), ("marsh-b", 0.04)] {
+        let mus: Vec<f64> = values
+            .iter()
+            .filter(|v| v["record"] == "cycle" && v["station"] == name)
+            .filter(|v| v["flags"] == serde_json::json!([]))
+            .map(|v| v["viscosity_pa_s"].as_f64().unwrap())
+            .collect();
+        assert!(!mus.is_empty(), "{name}: an unflagged cycle");
+        for mu in mus {
+            assert!(
+                (mu / truth_pa_s - 1.0).abs() < 0.03,
+                "{name}: {mu} Pa·s against its own rig's {truth_pa_s}"
+            );
+        }
+    }
 }

@@ -251,9 +251,15 @@ fn calibrate(a: cli::CalibrateArgs) -> Result<(), String> {
             outcome: None,
             done: done.clone(),
         };
+        // The station's own interface, or the file's.
+        let interface = station_cfg
+            .interface
+            .clone()
+            .unwrap_or_else(|| cfg.interface.clone());
         rt.block_on(async {
-            let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
-                .map_err(|e| e.to_string())?;
+            let bus =
+                SocketCan::open(&interface, &receive_filters(&set)).map_err(|e| e.to_string())?;
+            let bus = rheod::run::Buses::one(interface, bus);
             let opts = RunOptions {
                 start: true,
                 clock_from_first_frame: false,
@@ -445,10 +451,15 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
         if speed != 1.0 {
             tokio::spawn(demo::pace_clock(speed));
         }
-        let bus = transport::MemoryBus::new();
+        // One in-process bus per interface of the config, as `rheod run`
+        // opens one socket per interface.
+        let interfaces = cfg.interfaces();
+        let memory: Vec<transport::MemoryBus> =
+            interfaces.iter().map(|_| transport::MemoryBus::new()).collect();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let mut plants = Vec::new();
-        for s in set.stations() {
+        for (s, b) in set.stations().iter().zip(set.buses()) {
+            let bus = &memory[b.index()];
             let scene = match s {
                 rheo_core::multi::AnyStation::Marsh(_) => &marsh_scene,
                 rheo_core::multi::AnyStation::Helical(_) => &helical_scene,
@@ -486,7 +497,18 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
                 }
             }
         };
-        let station_bus = bus.endpoint(&receive_filters(&set));
+        let station_bus = rheod::run::Buses::new(
+            interfaces
+                .into_iter()
+                .zip(&memory)
+                .enumerate()
+                .map(|(k, (interface, bus))| {
+                    let filters =
+                        rheod::run::receive_filters_on(&set, rheo_core::multi::BusId::new(k));
+                    (interface, bus.endpoint(&filters))
+                })
+                .collect(),
+        );
         let data_dir = cfg.data_dir();
         let summary = rheod::service::run_service(
             &cfg,
@@ -538,9 +560,16 @@ fn run(command: Command) -> Result<(), String> {
             }
             let (set, rt) = stations_and_runtime(&cfg)?;
             rt.block_on(async {
-                let bus = SocketCan::open(&cfg.interface, &receive_filters(&set))
-                    .map_err(|e| e.to_string())?;
-                tracing::info!(interface = %cfg.interface, "on the bus");
+                // One socket per interface, each filtered to its stations.
+                let mut buses = Vec::new();
+                for (k, interface) in cfg.interfaces().into_iter().enumerate() {
+                    let filters =
+                        rheod::run::receive_filters_on(&set, rheo_core::multi::BusId::new(k));
+                    let bus = SocketCan::open(&interface, &filters).map_err(|e| e.to_string())?;
+                    tracing::info!(%interface, stations = filters.len(), "on the bus");
+                    buses.push((interface, bus));
+                }
+                let bus = rheod::run::Buses::new(buses);
                 let opts = RunOptions {
                     start: cfg.start,
                     clock_from_first_frame: replay,
@@ -608,7 +637,7 @@ fn run(command: Command) -> Result<(), String> {
                 Ok(cfg) => {
                     println!(
                         "{path}: ok — interface {}, {} Marsh and {} helical station(s), HTTP {}, data in {}{}",
-                        cfg.interface,
+                        cfg.interfaces().join(" + "),
                         cfg.marsh.len(),
                         cfg.helical.len(),
                         rheo_core::config::file::bind::text(cfg.http.bind),

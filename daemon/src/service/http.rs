@@ -596,6 +596,7 @@ pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
             calibration: s.calibration.as_ref(),
             cycle: s.cycle,
             faults: &s.faults,
+            interface: &s.interface,
             kind: s.kind,
             last_measurement: s.last_measurement.as_deref(),
             last_measurement_age_s: s.last_measurement_unix_s.map(|t| (now - t).max(0.0)),
@@ -624,6 +625,18 @@ pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
         .collect();
     StatusView {
         bus_state: st.bus_state.tag(),
+        buses: st
+            .buses
+            .iter()
+            .map(|b| BusView {
+                interface: &b.interface,
+                losses: b.stats.losses,
+                rx_frames: b.stats.rx_frames,
+                state: b.state.tag(),
+                tx_failed: b.stats.tx_failed,
+                tx_frames: b.stats.tx_frames,
+            })
+            .collect(),
         now_unix_s: now,
         ready,
         started_unix_s: st.started_unix_s,
@@ -640,7 +653,10 @@ pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
 /// `/status` (see [`status_json`]).
 #[derive(Debug, Serialize)]
 pub struct StatusView<'a> {
+    /// Every bus's: a lost one's when any is lost.
     bus_state: &'static str,
+    /// Each CAN interface, in the stations' bus order.
+    buses: Vec<BusView<'a>>,
     now_unix_s: f64,
     ready: bool,
     started_unix_s: f64,
@@ -656,6 +672,18 @@ struct StoreView<'a> {
     pending: usize,
 }
 
+/// One CAN interface on `/status`: its state and its counters as of the
+/// last tick.
+#[derive(Debug, Serialize)]
+struct BusView<'a> {
+    interface: &'a str,
+    losses: u64,
+    rx_frames: u64,
+    state: &'static str,
+    tx_failed: u64,
+    tx_frames: u64,
+}
+
 /// One station on `/status`.
 #[derive(Debug, Serialize)]
 struct StationView<'a> {
@@ -665,6 +693,8 @@ struct StationView<'a> {
     calibration: Option<&'a rheo_core::calibration::CalibrationCite>,
     cycle: u64,
     faults: &'a BTreeMap<InterlockKind, u64>,
+    /// The CAN interface it is on.
+    interface: &'a str,
     kind: &'static str,
     /// The stored line, as it is.
     last_measurement: Option<&'a RawValue>,

@@ -23,7 +23,7 @@ pub mod wits;
 pub use crate::config::{HttpConfig, StoreConfig, WitsConfig};
 
 use crate::config::{RunConfig, RunConfigExt as _};
-use crate::run::{run_stations, RunOptions, RunSummary};
+use crate::run::{run_stations, Buses, RunOptions, RunSummary};
 use rheo_core::multi::StationSet;
 use std::future::Future;
 use std::io::Write;
@@ -61,7 +61,7 @@ pub fn load_token(http: &HttpConfig) -> Result<Option<String>, String> {
 pub async fn run_service<T: Transport, W: Write + Send + 'static>(
     cfg: &RunConfig,
     set: StationSet,
-    bus: T,
+    bus: Buses<T>,
     opts: RunOptions,
     shutdown: impl Future<Output = ()>,
     out: W,
@@ -78,7 +78,7 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
     cfg: &RunConfig,
     store: store::Store,
     set: StationSet,
-    bus: T,
+    bus: Buses<T>,
     opts: RunOptions,
     shutdown: impl Future<Output = ()>,
     out: W,
@@ -86,7 +86,13 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
 ) -> Result<RunSummary, String> {
     let data_dir = cfg.data_dir();
     let token = load_token(&cfg.http)?;
-    let (mut sink, shared) = sink::ServiceSink::new(&set, store, &data_dir, out, cfg.wits.clone())?;
+    let interfaces: Vec<String> = bus
+        .reports()
+        .iter()
+        .map(|r| r.interface.to_string())
+        .collect();
+    let (mut sink, shared) =
+        sink::ServiceSink::new(&set, &interfaces, store, &data_dir, out, cfg.wits.clone())?;
     let (control_tx, control_rx) = tokio::sync::mpsc::channel(16);
     if let Some(addr) = cfg.http.bind {
         let state = http::AppState {

@@ -96,6 +96,8 @@ pub struct StationStatus {
     pub kind: &'static str,
     /// Bus slot.
     pub slot: u8,
+    /// The CAN interface it is on.
+    pub interface: String,
     /// Phase (`rest`, `fill`, …, `faulted`, `idle`, `sweep`).
     pub phase: PhaseName,
     /// Since when (Unix seconds).
@@ -133,6 +135,7 @@ impl Default for StationStatus {
             name: String::new(),
             kind: "",
             slot: 0,
+            interface: String::new(),
             phase: PhaseName::Idle,
             phase_since_unix_s: 0.0,
             cycle: 0,
@@ -185,6 +188,17 @@ fn calibration_status(
     }
 }
 
+/// One CAN interface in the [`Status`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct BusStatus {
+    /// Its name (`can0`).
+    pub interface: String,
+    /// Its last state (`up` until told otherwise).
+    pub state: BusState,
+    /// Its transport's counters (as of the last tick).
+    pub stats: TransportStats,
+}
+
 /// What the HTTP thread reads.
 #[derive(Debug, Clone)]
 pub struct Status {
@@ -192,12 +206,15 @@ pub struct Status {
     pub started_unix_s: f64,
     /// The stations.
     pub stations: Vec<StationStatus>,
-    /// The CAN bus's last state (`up` until told otherwise).
+    /// The CAN buses' state: a lost one's when any is lost (the first of
+    /// them), else the last change's (`up` until told otherwise).
     pub bus_state: BusState,
-    /// Bus state changes seen, by state's tag.
+    /// Bus state changes seen (every bus), by state's tag.
     pub bus_events: BTreeMap<&'static str, u64>,
-    /// The transport's counters.
+    /// The transports' counters, every bus added up.
     pub bus: TransportStats,
+    /// Each CAN interface, in the stations' bus order.
+    pub buses: Vec<BusStatus>,
     /// Entries committed to the store since start.
     pub store_entries: u64,
     /// Entries waiting for the store.
@@ -220,6 +237,7 @@ impl Default for Status {
             bus_state: BusState::Up,
             bus_events: BTreeMap::new(),
             bus: TransportStats::default(),
+            buses: Vec::new(),
             store_entries: 0,
             store_pending: 0,
             store_dropped: 0,
@@ -321,8 +339,13 @@ pub struct Pending {
 pub enum Update {
     /// Nothing (waiting, ready, a stall, a control, a calibration cycle).
     None,
-    /// The bus changed state.
-    Bus(BusState),
+    /// A bus changed state.
+    Bus {
+        /// Its interface.
+        interface: String,
+        /// The new state.
+        state: BusState,
+    },
     /// A station changed phase.
     Phase {
         /// The new phase.
@@ -355,8 +378,6 @@ pub struct ServiceSink {
     lateness: Lateness,
     /// The helical stations' configured densities, by name.
     densities: BTreeMap<String, f64>,
-    /// Each station's slot, in the status's order.
-    slots: Vec<u8>,
     /// Each station's last reading of each instrument (the status's order),
     /// published at the tick.
     readings: Vec<BTreeMap<&'static str, ReadingStatus>>,
@@ -429,10 +450,12 @@ fn reading_value(r: &Reading) -> (f64, &'static str, bool) {
 }
 
 impl ServiceSink {
-    /// A sink for `set`, with its store open, its writer thread started
-    /// (writing the published lines to `out`) and its shared state.
+    /// A sink for `set`, whose bus `k` is on `interfaces[k]`, with its
+    /// store open, its writer thread started (writing the published lines
+    /// to `out`) and its shared state.
     pub fn new<W: Write + Send + 'static>(
         set: &StationSet,
+        interfaces: &[String],
         store: Store,
         data_dir: &std::path::Path,
         out: W,
@@ -443,7 +466,8 @@ impl ServiceSink {
         let stations = set
             .stations()
             .iter()
-            .map(|s| {
+            .zip(set.buses())
+            .map(|(s, bus)| {
                 let (kind, density) = match s {
                     AnyStation::Marsh(_) => ("marsh", None),
                     AnyStation::Helical(h) => ("helical", Some(h.config().density_kg_m3)),
@@ -456,6 +480,10 @@ impl ServiceSink {
                     name: s.name().to_string(),
                     kind,
                     slot: s.slot().get(),
+                    interface: interfaces
+                        .get(bus.index())
+                        .cloned()
+                        .unwrap_or_else(|| format!("bus {}", bus.index())),
                     phase: s.phase(),
                     phase_since_unix_s: now,
                     cycle: 0,
@@ -479,6 +507,14 @@ impl ServiceSink {
             bus_state: BusState::Up,
             bus_events: BTreeMap::new(),
             bus: TransportStats::default(),
+            buses: interfaces
+                .iter()
+                .map(|i| BusStatus {
+                    interface: i.clone(),
+                    state: BusState::Up,
+                    stats: TransportStats::default(),
+                })
+                .collect(),
             store_entries: 0,
             store_pending: 0,
             store_dropped: 0,
@@ -487,7 +523,7 @@ impl ServiceSink {
             timer_lateness: Lateness::default(),
         };
         seed_last_measurements(&store, &mut status);
-        let slots: Vec<u8> = status.stations.iter().map(|s| s.slot).collect();
+        let stations_n = status.stations.len();
         let latched = store
             .aside()
             .map(|a| format!("{}: {a}", store.path().display()));
@@ -529,8 +565,7 @@ impl ServiceSink {
             last_compute: None,
             lateness: Lateness::default(),
             densities,
-            readings: vec![BTreeMap::new(); slots.len()],
-            slots,
+            readings: vec![BTreeMap::new(); stations_n],
             readings_new: false,
         };
         Ok((sink, shared))
@@ -888,16 +923,29 @@ fn update_status(
     update: Update,
     stored: Option<Box<RawValue>>,
 ) {
-    if let Update::Bus(state) = update {
+    if let Update::Bus { interface, state } = update {
         *st.bus_events.entry(state.tag()).or_default() += 1;
-        st.bus_state = state;
+        match st.buses.iter_mut().find(|b| b.interface == interface) {
+            Some(b) => b.state = state,
+            None => st.buses.push(BusStatus {
+                interface,
+                state,
+                stats: TransportStats::default(),
+            }),
+        }
+        st.bus_state = st
+            .buses
+            .iter()
+            .map(|b| b.state)
+            .find(|s| s.is_lost())
+            .unwrap_or(state);
         return;
     }
     let Some(s) = st.stations.iter_mut().find(|s| s.name == station) else {
         return;
     };
     match update {
-        Update::None | Update::Bus(_) => {}
+        Update::None | Update::Bus { .. } => {}
         Update::Phase { to, cycle } => {
             if s.phase == PhaseName::Faulted {
                 s.active_fault = None;
@@ -955,7 +1003,12 @@ impl Sink for ServiceSink {
             self.calibration_finished(r);
         }
         let update = match ev {
-            LoopEvent::Bus { state, .. } => Update::Bus(state),
+            LoopEvent::Bus {
+                interface, state, ..
+            } => Update::Bus {
+                interface: interface.to_string(),
+                state,
+            },
             LoopEvent::Phase { change, .. } => Update::Phase {
                 to: change.to,
                 cycle: change.cycle,
@@ -1005,16 +1058,16 @@ impl Sink for ServiceSink {
         Ok(())
     }
 
-    fn frame(&mut self, now: Duration, msg: &Message) {
+    fn frame(&mut self, now: Duration, i: usize, msg: &Message) {
         let Message::Measurement { node, reading, .. } = msg else {
             return;
         };
-        let Some(i) = self.slots.iter().position(|s| *s == node.slot.get()) else {
+        let Some(readings) = self.readings.get_mut(i) else {
             return;
         };
         let (value, unit, sensor_fault) = reading_value(reading);
         // Kept here, published at the tick: no lock per frame.
-        self.readings[i].insert(
+        readings.insert(
             node.component.tag(),
             ReadingStatus {
                 value,
@@ -1042,7 +1095,7 @@ impl Sink for ServiceSink {
         &mut self,
         set: &StationSet,
         _now: Duration,
-        bus: TransportStats,
+        buses: &[crate::run::BusReport<'_>],
     ) -> Result<(), RunError> {
         let now = unix_now_s();
         self.shared
@@ -1053,7 +1106,17 @@ impl Sink for ServiceSink {
         // One write of the snapshot a second: the readings since the last
         // tick, the counters, each core's phase and calibration.
         self.shared.update(|st| {
-            st.bus = bus;
+            st.bus = crate::run::total(buses);
+            for r in buses {
+                match st.buses.iter_mut().find(|b| b.interface == r.interface) {
+                    Some(b) => b.stats = r.stats,
+                    None => st.buses.push(BusStatus {
+                        interface: r.interface.to_string(),
+                        state: BusState::Up,
+                        stats: r.stats,
+                    }),
+                }
+            }
             st.timer_lateness = lateness;
             for (i, (s, core)) in st.stations.iter_mut().zip(set.stations()).enumerate() {
                 (s.calibration, s.calibrating) = calibration_status(core);
@@ -1171,7 +1234,8 @@ mod tests {
         let set = marsh_only();
         let store = Store::open(&dir, &StoreConfig::default()).unwrap();
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         let f = FaultRecord {
             station: "marsh-1".into(),
             at_s: 2.0,
@@ -1188,6 +1252,7 @@ mod tests {
         sink.emit(LoopEvent::Fault(&f)).unwrap();
         sink.emit(LoopEvent::Bus {
             t_s: 3.0,
+            interface: "vcan0",
             state: BusState::BusOff,
         })
         .unwrap();
@@ -1211,6 +1276,9 @@ mod tests {
         assert_eq!(station["faults"]["overfill_level"], 1, "{view}");
         assert_eq!(station["phase"], "fill");
         assert_eq!(v["bus_state"], "bus_off");
+        assert_eq!(v["buses"][0]["interface"], "vcan0", "{view}");
+        assert_eq!(v["buses"][0]["state"], "bus_off", "{view}");
+        assert_eq!(station["interface"], "vcan0", "{view}");
 
         // Live readings wait for the tick: none per frame.
         let node = protocol::Node::new(
@@ -1225,10 +1293,17 @@ mod tests {
                 sensor_fault: false,
             },
         };
-        sink.frame(Duration::from_secs(4), &msg);
+        sink.frame(Duration::from_secs(4), 0, &msg);
         assert!(shared.status().stations[0].readings.is_empty());
-        sink.tick(&set, Duration::from_secs(5), TransportStats::default())
-            .unwrap();
+        sink.tick(
+            &set,
+            Duration::from_secs(5),
+            &[crate::run::BusReport {
+                interface: "vcan0",
+                stats: TransportStats::default(),
+            }],
+        )
+        .unwrap();
         let r = shared.status().stations[0].readings.get("PG11").cloned();
         assert_eq!(r.map(|r| (r.value, r.unit)), Some((2.5e5, "Pa")));
         sink.finish();
@@ -1246,7 +1321,8 @@ mod tests {
         let store = Store::open(&dir, &full).unwrap();
         let floor = store.free_space_floor();
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         emit_phases(&mut sink, 3);
         eventually("the store fault with 3 waiting", || {
             let st = shared.status();
@@ -1297,7 +1373,8 @@ mod tests {
         };
         let store = Store::open(&dir, &full).unwrap();
         let out = Out::default();
-        let (mut sink, _shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, _shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         emit_phases(&mut sink, 5);
         let end = sink.finish();
         assert_eq!((end.committed, end.unstored), (0, 5));
@@ -1326,7 +1403,8 @@ mod tests {
         let mut store = Store::open(&dir, &StoreConfig::default()).unwrap();
         store.set_commit_delay(Duration::from_secs(2));
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         // A subscriber checks each published entry against the store.
         let mut events = shared.events.subscribe();
         let check_dir = dir.clone();
@@ -1373,7 +1451,8 @@ mod tests {
         let store = Store::open(&dir, &StoreConfig::default()).unwrap();
         let aside = store.aside().cloned().unwrap();
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         emit_phases(&mut sink, 3);
         eventually("committed to the fresh file", || {
             shared.status().store_entries == 3
@@ -1396,7 +1475,8 @@ mod tests {
         let (store, damaged) = super::super::store::tests::damaged_after_the_check(&dir);
         let set = marsh_only();
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         emit_phases(&mut sink, 3);
         eventually("committed to a fresh file", || {
             shared.status().store_entries == 3
@@ -1436,7 +1516,8 @@ mod tests {
         let store = Store::open_unchecked(&dir);
         let set = marsh_only();
         let out = Out::default();
-        let (mut sink, shared) = ServiceSink::new(&set, store, &dir, out.clone(), None).unwrap();
+        let (mut sink, shared) =
+            ServiceSink::new(&set, &["vcan0".to_string()], store, &dir, out.clone(), None).unwrap();
         emit_phases(&mut sink, 1);
         eventually("the first committed into the damaged file", || {
             shared.status().store_entries == 1
@@ -1480,5 +1561,34 @@ mod tests {
         let kept_len = std::fs::metadata(&kept).unwrap().len() as usize;
         assert!(kept_len >= damaged.len(), "{kept_len} < {}", damaged.len());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// With two buses, one lost keeps the overall state lost while the
+    /// other changes; each bus keeps its own.
+    #[test]
+    fn one_lost_bus_of_two_is_the_overall_state_until_it_returns() {
+        let mut st = Status::default();
+        let bus = |st: &mut Status, interface: &str, state| {
+            let update = Update::Bus {
+                interface: interface.into(),
+                state,
+            };
+            update_status(st, "", 0.0, update, None);
+        };
+        bus(&mut st, "can0", BusState::Up);
+        bus(&mut st, "can1", BusState::Down);
+        bus(&mut st, "can0", BusState::ErrorWarning);
+        assert_eq!(st.bus_state, BusState::Down);
+        let states: Vec<(&str, BusState)> = st
+            .buses
+            .iter()
+            .map(|b| (b.interface.as_str(), b.state))
+            .collect();
+        assert_eq!(
+            states,
+            [("can0", BusState::ErrorWarning), ("can1", BusState::Down)]
+        );
+        bus(&mut st, "can1", BusState::Up);
+        assert_eq!(st.bus_state, BusState::Up);
     }
 }
