@@ -2,8 +2,9 @@
 //! the service loop, store and endpoints of `rheod run` against simulated rigs
 //! on an in-process bus): start-up time from exec to the ready line and to
 //! the first `/readyz` 200, and peak RSS once each station has measured, for
-//! the plain `rheod demo --http` (one Marsh, one helical station) and for
-//! four stations (two of each).
+//! the plain `rheod demo --http` (one Marsh, one helical station), for
+//! four stations (two of each) on one bus, and for sixteen on four buses
+//! (four interfaces of one `rheod`, and four `rheod` of one bus each).
 //! The simulated rigs run in the same process, so the RSS is an upper bound
 //! of `rheod run`'s; the VM test `four_stations_start_up_time_and_peak_rss`
 //! measures `rheod run` itself over vcan.
@@ -61,6 +62,38 @@ fn four_station_config(dir: &Path) -> std::path::PathBuf {
     );
     let path = dir.join("rheod-four.toml");
     std::fs::write(&path, four).expect("write the config");
+    path
+}
+
+/// The four stations of [`four_station_config`] on each of four
+/// interfaces (vcan0–vcan3: a bus addresses four slots), one `rheod`.
+fn sixteen_station_config(dir: &Path) -> std::path::PathBuf {
+    let four = std::fs::read_to_string(four_station_config(dir)).expect("read the config");
+    let (head, first) = four
+        .split_once("[[marsh]]")
+        .expect("a [[marsh]] table after the file's keys");
+    let stations = format!("[[marsh]]{first}");
+    let mut text = head.to_string();
+    for bus in 0..4 {
+        // Each table gets its interface as its first key; each station a
+        // name of its own.
+        let mut block = stations
+            .replace(
+                "[[marsh]]",
+                &format!("[[marsh]]\ninterface = \"vcan{bus}\""),
+            )
+            .replace(
+                "[[helical]]",
+                &format!("[[helical]]\ninterface = \"vcan{bus}\""),
+            );
+        for n in ["marsh-1", "marsh-2", "helical-1", "helical-2"] {
+            block = block.replace(&format!("\"{n}\""), &format!("\"{n}-bus{bus}\""));
+        }
+        text.push_str(&block);
+        text.push('\n');
+    }
+    let path = dir.join("rheod-sixteen.toml");
+    std::fs::write(&path, text).expect("write the config");
     path
 }
 
@@ -174,6 +207,14 @@ fn measure(what: &str, config: Option<&Path>, dir: &Path, stations: usize) -> Co
     cost
 }
 
+/// [`measure`] for a config whose stations span `buses` interfaces.
+fn measure_on(what: &str, config: &Path, dir: &Path, stations: usize, buses: usize) -> Cost {
+    Cost {
+        buses,
+        ..measure(what, Some(config), dir, stations)
+    }
+}
+
 /// `copies` processes of `config` at once (each its own bus, port and data
 /// directory), once every station of each has measured and two more
 /// minutes of cycling: their peak and resident RSS summed, and the CPU
@@ -236,6 +277,7 @@ fn cycling(what: &str, config: Option<&Path>, dir: &Path, stations: usize, copie
     Cost {
         stations: stations * copies,
         buses: copies,
+        processes: copies,
         ready_ms: f64::NAN,
         peak_mib,
         rss_mib,
@@ -246,8 +288,10 @@ fn cycling(what: &str, config: Option<&Path>, dir: &Path, stations: usize, copie
 /// What one configuration cost.
 struct Cost {
     stations: usize,
-    /// Buses, one `rheod` each.
+    /// CAN buses (interfaces).
     buses: usize,
+    /// `rheod` processes.
+    processes: usize,
     ready_ms: f64,
     peak_mib: f64,
     rss_mib: f64,
@@ -279,17 +323,26 @@ fn main() {
         measure("2 stations", Some(&two_station_config(&dir)), &dir, 2),
         measure("4 stations", Some(&four_station_config(&dir)), &dir, 4),
         // Sixteen stations are four buses (a bus addresses four slots):
-        // one `rheod` each, all at once.
+        // one `rheod` on the four interfaces, and then four `rheod`, one
+        // per bus, all at once.
+        measure_on(
+            "16 stations, 4 buses, 1 rheod",
+            &sixteen_station_config(&dir),
+            &dir,
+            16,
+            4,
+        ),
         cycling("16 stations", Some(&four_station_config(&dir)), &dir, 4, 4),
     ];
     let mut csv = String::from(
-        "stations,buses_and_processes,ready_ms,peak_rss_mib,rss_mib,cpu_percent_of_one_core\n",
+        "stations,buses,processes,ready_ms,peak_rss_mib,rss_mib,cpu_percent_of_one_core\n",
     );
     for c in &costs {
         csv.push_str(&format!(
-            "{},{},{},{:.2},{:.2},{:.3}\n",
+            "{},{},{},{},{:.2},{:.2},{:.3}\n",
             c.stations,
             c.buses,
+            c.processes,
             // Start-up is timed for one process only.
             if c.ready_ms.is_nan() {
                 String::new()
@@ -312,7 +365,7 @@ fn main() {
 /// peak RSS (MiB), each bar labelled with its value.
 fn chart(costs: &[Cost]) -> String {
     use std::fmt::Write;
-    let (w, h) = (640.0, 300.0);
+    let (w, h) = (900.0, 320.0);
     let mut s = String::new();
     let _ = write!(
         s,
@@ -330,7 +383,7 @@ fn chart(costs: &[Cost]) -> String {
         ("peak RSS, MiB", |c| c.peak_mib, " MiB"),
     ];
     for (p, (title, value, unit)) in panels.iter().enumerate() {
-        let (ox, oy, pw, ph) = (60.0 + p as f64 * 300.0, 50.0, 240.0, 200.0);
+        let (ox, oy, pw, ph) = (50.0 + p as f64 * 430.0, 50.0, 380.0, 200.0);
         let top = costs.iter().map(value).fold(0.0, f64::max).max(1e-9) * 1.25;
         let _ = write!(
             s,
@@ -354,6 +407,7 @@ fn chart(costs: &[Cost]) -> String {
                 "<rect x=\"{x:.1}\" y=\"{:.1}\" width=\"{:.1}\" height=\"{bh:.1}\" fill=\"#4a7ab5\"/>\n\
                  <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{v:.2}{unit}</text>\n\
                  <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{} station{}</text>\n\
+                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"10\">{}</text>\n\
                  <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"10\">{}</text>\n",
                 oy + ph - bh,
                 bw * 0.6,
@@ -368,7 +422,14 @@ fn chart(costs: &[Cost]) -> String {
                 if c.buses == 1 {
                     "one bus".to_string()
                 } else {
-                    format!("{} buses, {} rheod", c.buses, c.buses)
+                    format!("{} buses", c.buses)
+                },
+                x + bw * 0.3,
+                oy + ph + 42.0,
+                if c.processes == 1 {
+                    "one rheod".to_string()
+                } else {
+                    format!("{} rheod", c.processes)
                 }
             );
         }

@@ -1217,3 +1217,71 @@ fn post_calibrate_runs_a_calibration_and_stores_it() {
         "a calibration cycle listed as a measurement: {m}"
     );
 }
+
+/// Issue 17: one daemon on two interfaces. The sim config's stations on
+/// vcan0 and a second Marsh station in slot 0 of vcan1 (the same node ids,
+/// another bus), each bus with its own simulated rig: both Marsh stations
+/// measure, `/status` lists both buses and says which each station is on,
+/// and each has live readings of its own (they are kept by the station a
+/// frame went to, not by its slot, which the two share).
+#[test]
+fn status_lists_each_bus_and_a_station_on_each_measures() {
+    let sim = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../deploy/rheod-sim.toml"
+    ))
+    .unwrap();
+    let marsh = sim
+        .split("[[marsh]]")
+        .nth(1)
+        .and_then(|m| m.split("[[helical]]").next())
+        .expect("a [[marsh]] table before [[helical]]");
+    let config = format!(
+        "{sim}\n[[marsh]]\ninterface = \"vcan1\"{}",
+        marsh.replace("name = \"marsh-1\"", "name = \"marsh-b\"")
+    );
+    let d = demo_with("two-buses", Some(&config), |_| {});
+    let st = wait_status(
+        d.addr,
+        "a measurement on each bus",
+        Duration::from_secs(240),
+        |st| {
+            ["marsh-1", "marsh-b"]
+                .iter()
+                .all(|n| station(st, n)["measurements"].as_u64() >= Some(1))
+        },
+    );
+    let buses: Vec<(&Value, &Value)> = st["buses"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no buses: {st}"))
+        .iter()
+        .map(|b| (&b["interface"], &b["state"]))
+        .collect();
+    assert_eq!(
+        buses,
+        [
+            (&Value::from("vcan0"), &Value::from("up")),
+            (&Value::from("vcan1"), &Value::from("up"))
+        ],
+        "{st}"
+    );
+    for b in st["buses"].as_array().unwrap() {
+        assert!(b["rx_frames"].as_u64() > Some(0), "{b}");
+    }
+    for (name, interface) in [
+        ("marsh-1", "vcan0"),
+        ("helical-1", "vcan0"),
+        ("marsh-b", "vcan1"),
+    ] {
+        let s = station(&st, name);
+        assert_eq!(s["interface"], interface, "{s}");
+        assert!(
+            s["readings"]["PG8"].is_object() || s["kind"] == "helical",
+            "{name} has its own readings: {s}"
+        );
+        assert!(
+            s["active_faults"].as_array().is_some_and(|f| f.is_empty()),
+            "{s}"
+        );
+    }
+}

@@ -993,3 +993,111 @@ fn a_stopped_rheod_blames_no_instrument_and_cycles_on() {
         assert_eq!(w[1], w[0] + 1, "ids not consecutive: {ids:?}");
     }
 }
+
+/// One rheod on two interfaces (issue 17: a bus addresses four slots, so a
+/// rig of more stations is several buses): a Marsh station in slot 0 of
+/// vcan0 and another in slot 0 of vcan1, each with its own device-sim. Both
+/// measure; `ip link set vcan1 down` stops the second station only, the
+/// first measures on through the outage, and the second measures again once
+/// vcan1 is back.
+#[test]
+fn one_rheod_on_two_interfaces_measures_on_both_and_an_outage_stops_one() {
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(first) =
+        vcan_or_skip("one_rheod_on_two_interfaces_measures_on_both_and_an_outage_stops_one")
+    else {
+        return;
+    };
+    let second = std::env::var("RHEO_VCAN_SECOND").unwrap_or_else(|_| "vcan1".into());
+    if transport::interface_is_up(&second) != Some(true) {
+        let required = std::env::var("RHEO_REQUIRE_VCAN").is_ok_and(|v| v == "1");
+        assert!(
+            !required,
+            "vcan: RHEO_REQUIRE_VCAN=1 but {second} is not up"
+        );
+        report(&format!("vcan: two interfaces: SKIPPED — no {second} up"));
+        return;
+    }
+    let dir = artefacts();
+    let config = write_config(&dir, "rheod-two-buses.toml", true, &first);
+    let mut text = std::fs::read_to_string(&config).unwrap();
+    let marsh = text
+        .split("[[marsh]]")
+        .nth(1)
+        .expect("a [[marsh]] table")
+        .to_string();
+    assert!(marsh.contains("name = \"marsh-1\"") && marsh.contains("slot = 0"));
+    text += &format!(
+        "\n[[marsh]]\ninterface = \"{second}\"{}",
+        marsh.replace("name = \"marsh-1\"", "name = \"marsh-b\"")
+    );
+    std::fs::write(&config, text).unwrap();
+    let _rig_a = device_sim("quick-oil", 0, &first);
+    let _rig_b = device_sim("quick-oil", 0, &second);
+    let mut daemon = rheod(&config);
+    let cycle_of =
+        |name: &'static str| move |v: &Value| v["record"] == "cycle" && v["station"] == name;
+    for name in ["marsh-1", "marsh-b"] {
+        let c = daemon.wait_for(name, Duration::from_secs(240), cycle_of(name));
+        assert_eq!(c["flags"], serde_json::json!([]), "{c}");
+        println!(
+            "vcan: {name}: first cycle, viscosity {} Pa·s",
+            c["viscosity_pa_s"]
+        );
+    }
+    let cycles = |p: &Proc, name: &str| {
+        p.json()
+            .iter()
+            .filter(|v| v["record"] == "cycle" && v["station"] == name)
+            .count()
+    };
+    let _up = UpOnDrop(second.clone());
+    ip_link_set(&second, "down");
+    println!("vcan: ip link set {second} down");
+    let fault = daemon.wait_for("the bus-lost fault", Duration::from_secs(30), |v| {
+        v["event"] == "fault"
+    });
+    assert_eq!(fault["station"], "marsh-b", "{fault}");
+    assert_eq!(fault["interlock"], "bus_lost", "{fault}");
+    let down = daemon.wait_for("bus down", Duration::from_secs(5), |v| v["event"] == "bus");
+    assert_eq!(down["interface"], second.as_str(), "{down}");
+    let a_before = cycles(&daemon, "marsh-1");
+    let t0 = Instant::now();
+    while cycles(&daemon, "marsh-1") <= a_before {
+        assert!(
+            t0.elapsed() < Duration::from_secs(240),
+            "marsh-1 measured nothing while {second} was down"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    println!("vcan: marsh-1 measured while {second} was down");
+    let b_before = cycles(&daemon, "marsh-b");
+    ip_link_set(&second, "up");
+    let t0 = Instant::now();
+    while cycles(&daemon, "marsh-b") <= b_before {
+        assert!(
+            t0.elapsed() < Duration::from_secs(240),
+            "marsh-b measured nothing after {second} came back"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let faults: Vec<Value> = daemon
+        .json()
+        .into_iter()
+        .filter(|v| v["event"] == "fault")
+        .collect();
+    assert_eq!(faults.len(), 1, "only marsh-b's bus loss: {faults:?}");
+    let bus_events: Vec<(String, String)> = daemon
+        .json()
+        .into_iter()
+        .filter(|v| v["event"] == "bus")
+        .map(|v| (v["interface"].to_string(), v["state"].to_string()))
+        .collect();
+    assert!(
+        bus_events
+            .iter()
+            .all(|(i, _)| i.trim_matches('"') == second),
+        "{bus_events:?}"
+    );
+    assert!(daemon.stop("-TERM").success());
+}

@@ -403,6 +403,7 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
         for m in &mut cfg.marsh {
             *m = rheo_core::StationConfig {
                 name: std::mem::take(&mut m.name),
+                interface: m.interface.take(),
                 ..rheo_core::harness::station_config_for(&marsh_scene, m.slot)
             };
         }
@@ -411,6 +412,7 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
         for h in &mut cfg.helical {
             *h = rheo_core::helical::HelicalConfig {
                 name: std::mem::take(&mut h.name),
+                interface: h.interface.take(),
                 ..rheo_core::harness::helical_config_for(&helical_scene, h.slot)
             };
         }
