@@ -72,13 +72,34 @@ pub fn receive_filters_on(set: &StationSet, bus: BusId) -> Vec<Filter> {
 
 /// The CAN buses a loop drives: bus `k` (a [`BusId`]) is the `k`-th, with
 /// its interface's name. Receiving takes the buses in turn, so a busy bus
-/// does not keep another's frames waiting.
+/// does not keep another's frames waiting; a bus that failed is rested, or
+/// not retried, on its own, so a bad bus slows no other.
 #[derive(Debug)]
 pub struct Buses<T> {
     buses: Vec<(String, T)>,
     /// The bus polled first at the next receive.
     first: usize,
+    /// Per bus: not received from before this (a receive error).
+    resting: Vec<Option<Instant>>,
+    /// Per bus: its transmit queue stayed full; until this its sends are not
+    /// retried (each retry round holds the loop up to
+    /// [`QUEUE_FULL_HOLD`]'s order, and the other buses' stations with it).
+    queue_full_until: Vec<Option<Instant>>,
+    /// Per bus: sends failed at once in such a hold (counted in the bus's
+    /// `tx_failed`, which its transport did not see).
+    not_retried: Vec<u64>,
 }
+
+/// How long a bus whose receive failed is left alone (the loop slept this
+/// long when it had one bus; now the bus rests and the others go on).
+pub const RECEIVE_ERROR_REST: Duration = Duration::from_millis(50);
+
+/// After a send to a bus found its transmit queue full through every retry
+/// (about 100 ms: nothing acknowledges on that bus), its next sends for this
+/// long fail at once rather than each holding the loop through the retries.
+/// The stations refresh their commands, so a command lost here is sent
+/// again.
+pub const QUEUE_FULL_HOLD: Duration = Duration::from_secs(1);
 
 impl<T: Transport> Buses<T> {
     /// One bus, on `interface`.
@@ -88,7 +109,21 @@ impl<T: Transport> Buses<T> {
 
     /// Several buses, in the stations' [`BusId`] order.
     pub fn new(buses: Vec<(String, T)>) -> Self {
-        Buses { buses, first: 0 }
+        let n = buses.len();
+        Buses {
+            buses,
+            first: 0,
+            resting: vec![None; n],
+            queue_full_until: vec![None; n],
+            not_retried: vec![0; n],
+        }
+    }
+
+    /// Leave `bus` alone until `until` (its receive failed).
+    fn rest(&mut self, bus: BusId, until: Instant) {
+        if let Some(r) = self.resting.get_mut(bus.index()) {
+            *r = Some(until);
+        }
     }
 
     /// How many.
@@ -110,9 +145,11 @@ impl<T: Transport> Buses<T> {
     pub fn reports(&self) -> Vec<BusReport<'_>> {
         self.buses
             .iter()
-            .map(|(interface, t)| BusReport {
-                interface,
-                stats: t.stats(),
+            .zip(&self.not_retried)
+            .map(|((interface, t), not_retried)| {
+                let mut stats = t.stats();
+                stats.tx_failed += not_retried;
+                BusReport { interface, stats }
             })
             .collect()
     }
@@ -122,36 +159,71 @@ impl<T: Transport> Buses<T> {
         total(&self.reports())
     }
 
-    /// The next frame or state change of any bus, with its bus. Cancel-safe
-    /// as each [`Transport::recv`] is. No bus: never.
+    /// The next frame or state change of any bus, with its bus; a resting
+    /// bus is received from once its rest is over. Cancel-safe as each
+    /// [`Transport::recv`] is (a rest's sleep holds nothing). No bus: never.
     async fn recv(&mut self) -> (BusId, Result<BusEvent, TransportError>) {
-        if let [(_, only)] = self.buses.as_mut_slice() {
-            return (BusId::FIRST, only.recv().await);
-        }
         if self.buses.is_empty() {
             return std::future::pending().await;
         }
         let n = self.buses.len();
         let first = self.first % n;
+        let resting = &self.resting;
         let (before, after) = self.buses.split_at_mut(first);
         let waits: Vec<_> = after
             .iter_mut()
-            .chain(before.iter_mut())
-            .map(|(_, t)| Box::pin(t.recv()))
+            .enumerate()
+            .map(|(i, b)| (first + i, b))
+            .chain(before.iter_mut().enumerate())
+            .map(|(k, (_, t))| {
+                let rest = resting.get(k).copied().flatten();
+                Box::pin(async move {
+                    if let Some(until) = rest {
+                        tokio::time::sleep_until(until).await;
+                    }
+                    (k, t.recv().await)
+                })
+            })
             .collect();
-        let (ev, k, _) = futures_util::future::select_all(waits).await;
-        let bus = (first + k) % n;
+        let ((bus, ev), _, _) = futures_util::future::select_all(waits).await;
         self.first = bus + 1;
+        if let Some(r) = self.resting.get_mut(bus) {
+            *r = None;
+        }
         (BusId::new(bus), ev)
     }
 
-    /// Put `frame` on `bus`.
+    /// Put `frame` on `bus`. A bus whose queue stayed full a moment ago
+    /// ([`QUEUE_FULL_HOLD`]) is not retried: the send fails at once.
     async fn send(&mut self, bus: BusId, frame: &protocol::CanFrame) -> Result<(), TransportError> {
-        match self.buses.get_mut(bus.index()) {
+        let k = bus.index();
+        let now = Instant::now();
+        if self
+            .queue_full_until
+            .get(k)
+            .copied()
+            .flatten()
+            .is_some_and(|u| now < u)
+        {
+            if let Some(c) = self.not_retried.get_mut(k) {
+                *c += 1;
+            }
+            return Err(TransportError::QueueFull {
+                tries: 0,
+                waited_ms: 0,
+            });
+        }
+        let sent = match self.buses.get_mut(k) {
             Some((_, t)) => t.send(frame).await,
             // `run_stations` checks that every station's bus was opened.
             None => Err(TransportError::Closed),
+        };
+        if let (Err(TransportError::QueueFull { .. }), Some(u)) =
+            (&sent, self.queue_full_until.get_mut(k))
+        {
+            *u = Some(Instant::now() + QUEUE_FULL_HOLD);
         }
+        sent
     }
 }
 
@@ -801,7 +873,7 @@ pub async fn run_stations<T: Transport>(
                     // A socket error that is not the bus going away: say so and
                     // go on; a persistent one shows as silent instruments.
                     tracing::error!(interface = bus.interface(b), error = %e, "CAN receive");
-                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    bus.rest(b, Instant::now() + RECEIVE_ERROR_REST);
                 }
             },
             Wake::Control(c) => match c {
@@ -1364,5 +1436,173 @@ mod tests {
             "interface = \"vcan0\"\n[[marsh]]\nname = \"m\"\n[marsh.calibration]\nfluids = \"oil\"\n",
         );
         assert!(unknown.unwrap_err().to_string().contains("fluids"));
+    }
+
+    /// A bus for the [`Buses`] tests: an endless queue of frames (`busy`),
+    /// or nothing but receive errors, or silence; sends find the queue full
+    /// when `queue_full`.
+    struct Scripted {
+        recv: Recv,
+        queue_full: bool,
+        sends: u64,
+    }
+
+    #[derive(Clone, Copy)]
+    enum Recv {
+        Busy,
+        Failing,
+        Silent,
+    }
+
+    impl Transport for Scripted {
+        async fn recv(&mut self) -> Result<BusEvent, TransportError> {
+            match self.recv {
+                Recv::Busy => {
+                    let f = protocol::CanFrame::new(protocol::CanId::Standard(0x181), &[0; 8])
+                        .expect("a standard frame");
+                    Ok(BusEvent::Frame(f, None))
+                }
+                Recv::Failing => Err(TransportError::Io(std::io::Error::other("scripted"))),
+                Recv::Silent => std::future::pending().await,
+            }
+        }
+        async fn send(&mut self, _frame: &protocol::CanFrame) -> Result<(), TransportError> {
+            self.sends += 1;
+            if self.queue_full {
+                Err(TransportError::QueueFull {
+                    tries: 12,
+                    waited_ms: 100,
+                })
+            } else {
+                Ok(())
+            }
+        }
+        fn stats(&self) -> TransportStats {
+            TransportStats::default()
+        }
+    }
+
+    fn scripted(recv: Recv) -> Scripted {
+        Scripted {
+            recv,
+            queue_full: false,
+            sends: 0,
+        }
+    }
+
+    fn paused() -> tokio::runtime::Runtime {
+        tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .start_paused(true)
+            .build()
+            .unwrap()
+    }
+
+    /// Two buses that both always have a frame: they are received from in
+    /// turn, so the first never starves the second.
+    #[test]
+    fn busy_buses_are_received_from_in_turn() {
+        let mut buses = Buses::new(vec![
+            ("can0".into(), scripted(Recv::Busy)),
+            ("can1".into(), scripted(Recv::Busy)),
+        ]);
+        let got: Vec<usize> = paused().block_on(async {
+            let mut got = Vec::new();
+            for _ in 0..6 {
+                got.push(buses.recv().await.0.index());
+            }
+            got
+        });
+        assert_eq!(got, [0, 1, 0, 1, 0, 1]);
+    }
+
+    /// A bus whose receive fails rests; the other bus's frames come on
+    /// meanwhile, and the failing one is tried again after its rest.
+    #[test]
+    fn a_failing_bus_rests_and_the_other_goes_on() {
+        let mut buses = Buses::new(vec![
+            ("can0".into(), scripted(Recv::Failing)),
+            ("can1".into(), scripted(Recv::Busy)),
+        ]);
+        paused().block_on(async {
+            let (b, ev) = buses.recv().await;
+            assert_eq!(b.index(), 0);
+            assert!(ev.is_err());
+            let t0 = Instant::now();
+            buses.rest(b, t0 + RECEIVE_ERROR_REST);
+            // Within the rest: can1 only, and no time passes.
+            for _ in 0..5 {
+                assert_eq!(buses.recv().await.0.index(), 1);
+            }
+            assert_eq!(Instant::now(), t0);
+            // can1 silent now: the next event is can0's, after its rest.
+            buses.buses[1].1.recv = Recv::Silent;
+            let (b, ev) = buses.recv().await;
+            assert_eq!(b.index(), 0);
+            assert!(ev.is_err());
+            assert_eq!(Instant::now(), t0 + RECEIVE_ERROR_REST);
+        });
+    }
+
+    /// A bus whose transmit queue stayed full is not retried for a while:
+    /// its next sends fail at once (counted as failed), the other bus's go
+    /// through, and after the hold it is tried again.
+    #[test]
+    fn a_bus_with_a_full_queue_is_not_retried_for_a_while() {
+        let mut full = scripted(Recv::Silent);
+        full.queue_full = true;
+        let mut buses = Buses::new(vec![
+            ("can0".into(), full),
+            ("can1".into(), scripted(Recv::Silent)),
+        ]);
+        let f = protocol::CanFrame::new(protocol::CanId::Standard(0x200), &[0; 8]).unwrap();
+        paused().block_on(async {
+            let (a, b) = (BusId::new(0), BusId::new(1));
+            assert!(matches!(
+                buses.send(a, &f).await,
+                Err(TransportError::QueueFull { tries: 12, .. })
+            ));
+            for _ in 0..3 {
+                assert!(matches!(
+                    buses.send(a, &f).await,
+                    Err(TransportError::QueueFull { tries: 0, .. })
+                ));
+                assert!(buses.send(b, &f).await.is_ok());
+            }
+            assert_eq!(buses.buses[0].1.sends, 1, "not retried in the hold");
+            assert_eq!(buses.reports()[0].stats.tx_failed, 3);
+            tokio::time::sleep(QUEUE_FULL_HOLD).await;
+            assert!(buses.send(a, &f).await.is_err());
+            assert_eq!(buses.buses[0].1.sends, 2, "tried again after the hold");
+        });
+    }
+
+    /// The stations on more buses than were opened: refused before the loop.
+    #[test]
+    fn stations_on_more_buses_than_opened_are_refused() {
+        let cfg = RunConfig::parse(
+            "interface = \"vcan0\"\n[[marsh]]\nname = \"a\"\n\
+             [[marsh]]\nname = \"b\"\ninterface = \"vcan1\"\n",
+        )
+        .unwrap();
+        let set = cfg.stations(Duration::ZERO).unwrap();
+        let r = paused().block_on(run_stations(
+            set,
+            Buses::one("vcan0", scripted(Recv::Silent)),
+            RunOptions::default(),
+            None,
+            std::future::pending(),
+            &mut JsonLines::new(Vec::new()),
+        ));
+        assert!(
+            matches!(
+                r,
+                Err(RunError::Buses {
+                    stations: 2,
+                    given: 1
+                })
+            ),
+            "{r:?}"
+        );
     }
 }
