@@ -57,8 +57,18 @@ impl Harness {
         Self::with_stations(scene, stations)
     }
 
-    /// A harness for `scene` around stations of either kind (built at time zero).
+    /// A harness for `scene` around stations of either kind (built at time
+    /// zero), all on one bus: the harness's one plant answers on one bus.
     pub fn with_stations(scene: &Scene, stations: StationSet) -> Result<Self, ConfigError> {
+        if stations.bus_count() > 1 {
+            return Err(ConfigError {
+                field: "interface",
+                reason: format!(
+                    "the harness runs one bus; these stations span {}",
+                    stations.bus_count()
+                ),
+            });
+        }
         let slots: Vec<StationSlot> = stations.stations().iter().map(|s| s.slot()).collect();
         let plant = Plant::new(scene, &slots);
         // The stations' start-up frames stay queued until the first step, so a

@@ -9,7 +9,8 @@
 //!   machine: readings in through `handle_*`, frames, records and the next
 //!   deadline out through `poll_*`; time is an argument, never read;
 //! - [`helical`]: the helical-channel station core (Fig. 2.9);
-//! - [`multi`]: several stations on one bus;
+//! - [`multi`]: several stations on one bus or several, routed by (bus,
+//!   slot);
 //! - [`rheology`], [`tube_fit`], [`step_plan`], [`steady`], [`stats`],
 //!   [`temperature`], [`calibration`]: the maths, pure functions;
 //! - [`duct`], [`duct_hb`], [`duct_surface`], [`helical_fit`]: the

@@ -34,7 +34,7 @@ pub struct Cli {
 /// `rheod`'s subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Run the stations of a config on its CAN interface.
+    /// Run the stations of a config on its CAN interfaces.
     ///
     /// Runs until SIGINT or SIGTERM, which put every station in its safe
     /// state. One JSON line per measurement, fault, phase change and bus
@@ -67,8 +67,9 @@ pub enum Command {
     /// coefficient, writes DIR/calibration/NAME.json (DIR: --data-dir, else
     /// the config's data_dir) and prints the result; exit 0, else an error
     /// and 2. --scene runs against the simulated rig in-process (the station
-    /// is marsh-1); --config on the CAN interface of FILE (not while `rheod
-    /// run` drives that station: use POST /stations/NAME/calibrate there).
+    /// is marsh-1); --config on the station's CAN interface in FILE (not
+    /// while `rheod run` drives that station: use POST
+    /// /stations/NAME/calibrate there).
     Calibrate(CalibrateArgs),
     /// Re-analyse recorded points offline (CSV in, one JSON line out).
     #[command(subcommand)]
@@ -177,7 +178,7 @@ pub struct CalibrateArgs {
     /// or --config for its data_dir; the binary's feature `sim`).
     #[arg(long, value_name = "NAME|FILE", conflicts_with = "station")]
     pub scene: Option<String>,
-    /// Calibrate a station of this config on its CAN interface.
+    /// Calibrate a station of this config on the station's CAN interface.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// With --config: the Marsh station's name.

@@ -6,8 +6,9 @@
 //!   validator are `rheo_core::config`'s; this reads the file and
 //!   `$STATE_DIRECTORY`), which [`run`] and [`service`] both import and
 //!   which imports neither;
-//! - [`run`]: `rheod run`, the tokio loop: one `select!` over the bus, the
-//!   stations' deadline, operator commands and shutdown;
+//! - [`run`]: `rheod run`, the tokio loop: one `select!` over the buses (one
+//!   per CAN interface), the stations' deadline, operator commands and
+//!   shutdown;
 //! - [`service`]: what runs beside the loop: the record store, HTTP and the
 //!   status page, WITS0, sd_notify, metrics, the config check;
 //! - [`calibration_file`], [`calibrate`]: the tube calibration's files and

@@ -88,6 +88,9 @@ pub struct Buses<T> {
     /// Per bus: sends failed at once in such a hold (counted in the bus's
     /// `tx_failed`, which its transport did not see).
     not_retried: Vec<u64>,
+    /// Per bus: frames the stations wanted sent while it was down, since
+    /// it last came back (logged when it does).
+    unsent_while_down: Vec<u64>,
 }
 
 /// How long a bus whose receive failed is left alone (the loop slept this
@@ -116,7 +119,23 @@ impl<T: Transport> Buses<T> {
             resting: vec![None; n],
             queue_full_until: vec![None; n],
             not_retried: vec![0; n],
+            unsent_while_down: vec![0; n],
         }
+    }
+
+    /// A frame for `bus` not sent: the bus was down.
+    fn unsent_while_down(&mut self, bus: BusId) {
+        if let Some(c) = self.unsent_while_down.get_mut(bus.index()) {
+            *c += 1;
+        }
+    }
+
+    /// The frames for `bus` not sent while it was down, counted from zero
+    /// again.
+    fn take_unsent_while_down(&mut self, bus: BusId) -> u64 {
+        self.unsent_while_down
+            .get_mut(bus.index())
+            .map_or(0, std::mem::take)
     }
 
     /// Leave `bus` alone until `until` (its receive failed).
@@ -258,8 +277,8 @@ pub struct RunSummary {
     pub records: u64,
     /// Fault records written.
     pub faults: u64,
-    /// Frames the stations wanted sent while the bus was down (since the last
-    /// return of the bus; logged when it returns).
+    /// Frames the stations wanted sent while their bus was down, over the
+    /// run (each bus's own count is logged when it returns).
     pub unsent_while_down: u64,
     /// Bus state changes seen.
     pub bus_events: u64,
@@ -858,12 +877,13 @@ pub async fn run_stations<T: Transport>(
                     if state.is_lost() {
                         set.handle_bus_lost_on(t, b, state.tag());
                     } else if state.is_restored() {
-                        if summary.unsent_while_down > 0 {
+                        let unsent = bus.take_unsent_while_down(b);
+                        if unsent > 0 {
                             tracing::warn!(
-                                frames = summary.unsent_while_down,
-                                "frames not sent while a bus was down"
+                                interface = bus.interface(b),
+                                frames = unsent,
+                                "frames not sent while the bus was down"
                             );
-                            summary.unsent_while_down = 0;
                         }
                         set.handle_bus_restored_on(t, b);
                     }
@@ -1107,7 +1127,10 @@ async fn drain<T: Transport>(
         match o {
             Output::Transmit(f) => match bus.send(b, &f).await {
                 Ok(()) => {}
-                Err(TransportError::Down) => summary.unsent_while_down += 1,
+                Err(TransportError::Down) => {
+                    summary.unsent_while_down += 1;
+                    bus.unsent_while_down(b);
+                }
                 Err(e) => {
                     tracing::warn!(interface = bus.interface(b), frame = %f, error = %e, "frame not sent")
                 }

@@ -201,8 +201,9 @@ fn remove(doc: &mut toml::Table, path: &[Segment]) -> Option<usize> {
     Some(last_key + 1)
 }
 
-/// Why `name` cannot be a network interface's name (Linux: 1–15 bytes, no
-/// `/`, no white space, not `.` or `..`); `None` if it can.
+/// Why `name` cannot be a network interface's name (Linux's
+/// `dev_valid_name`: 1–15 bytes, no `/`, `:`, NUL or white space, not `.`
+/// or `..`); `None` if it can.
 pub fn interface_problem(name: &str) -> Option<String> {
     if name.trim().is_empty() {
         return Some("must name a CAN interface (can0, vcan0)".into());
@@ -213,9 +214,12 @@ pub fn interface_problem(name: &str) -> Option<String> {
             name.len()
         ));
     }
-    if name == "." || name == ".." || name.contains(|c: char| c == '/' || c.is_whitespace()) {
+    if name == "."
+        || name == ".."
+        || name.contains(|c: char| matches!(c, '/' | ':' | '\0') || c.is_whitespace())
+    {
         return Some(format!(
-            "{name:?} cannot be an interface name (no `/`, no white space)"
+            "{name:?} cannot be an interface name (no `/`, `:`, NUL or white space)"
         ));
     }
     None
@@ -598,7 +602,7 @@ mod tests {
              [[marsh]]\nname = \"a\"\nslot = 2\ninterface = \"vcan0\"\n\
              [[helical]]\nname = \"c\"\nslot = 2\n\
              [[marsh]]\nname = \"d\"\nslot = 1\ninterface = \"this-is-far-too-long\"\n\
-             [[marsh]]\nname = \"e\"\nslot = 3\ninterface = \"can 1\"\n",
+             [[marsh]]\nname = \"e\"\nslot = 3\ninterface = \"can:1\"\n",
         )
         .unwrap_err();
         let keys: Vec<&str> = errs.iter().map(|e| e.key.as_str()).collect();

@@ -1,5 +1,5 @@
 //! The `rheod` binary: parses the command line with [`rheod::cli`] (clap)
-//! and runs the subcommand: `run` (the stations on a CAN interface),
+//! and runs the subcommand: `run` (the stations on their CAN interfaces),
 //! `check-config`, `demo`, `decode`, `calibrate`, `analyze`, `model`,
 //! `completions` and `man`.
 

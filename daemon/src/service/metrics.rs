@@ -19,6 +19,7 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use std::fmt::Write as _;
 use std::sync::atomic::Ordering;
+use transport::TransportStats;
 
 /// The content type of the exposition.
 pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
@@ -357,34 +358,47 @@ pub fn metrics_text(st: &Status, ready: bool, now: f64) -> String {
     for (state, n) in &st.bus_events {
         e.sample(f, "", &[("state", state)], *n);
     }
-    let b = st.bus;
-    for (name, help, v) in [
-        (
-            "rheod_can_rx_frames_total",
-            "CAN frames received.",
-            b.rx_frames,
-        ),
-        ("rheod_can_tx_frames_total", "CAN frames sent.", b.tx_frames),
+    // The CAN counters per interface (label `interface`); a status that
+    // lists no bus (none opened yet) gives the totals unlabelled.
+    type CanCounter = (&'static str, &'static str, fn(&TransportStats) -> u64);
+    let can: [CanCounter; 6] = [
+        ("rheod_can_rx_frames_total", "CAN frames received.", |b| {
+            b.rx_frames
+        }),
+        ("rheod_can_tx_frames_total", "CAN frames sent.", |b| {
+            b.tx_frames
+        }),
         (
             "rheod_can_tx_retried_total",
             "Sends retried on a full transmit queue.",
-            b.tx_retried,
+            |b| b.tx_retried,
         ),
         (
             "rheod_can_tx_failed_total",
             "Frames not sent after the retries.",
-            b.tx_failed,
+            |b| b.tx_failed,
         ),
         (
             "rheod_can_error_frames_total",
             "CAN error frames received.",
-            b.error_frames,
+            |b| b.error_frames,
         ),
         (
             "rheod_can_bus_losses_total",
             "Times the bus went away (down, bus-off).",
-            b.losses,
+            |b| b.losses,
         ),
+    ];
+    for (name, help, value) in can {
+        let f = e.family(name, Counter, help);
+        if st.buses.is_empty() {
+            e.sample(f, "", &[], value(&st.bus));
+        }
+        for bus in &st.buses {
+            e.sample(f, "", &[("interface", &bus.interface)], value(&bus.stats));
+        }
+    }
+    for (name, help, v) in [
         (
             "rheod_store_entries_total",
             "Reports committed to the store since start.",
@@ -549,6 +563,41 @@ mod tests {
             .collect();
         assert_eq!(visc.len(), 3, "{text}");
         assert!(text.contains("rheod_timer_lateness_seconds_bucket{le=\"+Inf\"} 1\n"));
+    }
+
+    /// Two buses: each CAN counter is one family with a sample per
+    /// interface, so an alert can say which bus failed.
+    #[test]
+    fn the_can_counters_are_per_interface() {
+        let mut st = status();
+        for (interface, rx) in [("can0", 10), ("can1", 7)] {
+            st.buses.push(super::super::sink::BusStatus {
+                interface: interface.into(),
+                state: transport::BusState::Up,
+                stats: TransportStats {
+                    rx_frames: rx,
+                    ..TransportStats::default()
+                },
+            });
+        }
+        let text = metrics_text(&st, true, 20.0);
+        let names = groups(&text).unwrap_or_else(|e| panic!("{e}\n{text}"));
+        assert_eq!(
+            names
+                .iter()
+                .filter(|n| *n == "rheod_can_rx_frames_total")
+                .count(),
+            1,
+            "{text}"
+        );
+        assert!(
+            text.contains("rheod_can_rx_frames_total{interface=\"can0\"} 10\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("rheod_can_rx_frames_total{interface=\"can1\"} 7\n"),
+            "{text}"
+        );
     }
 
     #[test]
