@@ -411,6 +411,8 @@ pub struct HelicalStation {
     opening_cmd_pct: f64,
     opening_cmd_since: Duration,
     opening_reported_pct: Option<f64>,
+    /// When valve 8's last report arrived.
+    opening_reported_at: Option<Duration>,
     valve_alarmed: bool,
     /// The check at the end of the travel allowance has run.
     valve_deadline_spent: bool,
@@ -458,6 +460,7 @@ impl HelicalStation {
             opening_cmd_pct: 100.0,
             opening_cmd_since: now,
             opening_reported_pct: None,
+            opening_reported_at: None,
             valve_alarmed: false,
             valve_deadline_spent: false,
             next_refresh: now,
@@ -717,12 +720,15 @@ impl HelicalStation {
         }
     }
 
+    /// Trip when valve 8 still reports an opening other than its command
+    /// once the travel allowance is over. A report from before the
+    /// allowance ended (the node or the bus held the next one back) is not
+    /// judged: the next report is. A valve never heard from trips at the
+    /// allowance's end.
     fn check_valve(&mut self, now: Duration) {
-        if self.valve_alarmed
-            || now
-                < self.opening_cmd_since
-                    + crate::config::saturating_duration_s(self.cfg.valve_travel_allowance_s)
-        {
+        let due = self.opening_cmd_since
+            + crate::config::saturating_duration_s(self.cfg.valve_travel_allowance_s);
+        if self.valve_alarmed || now < due {
             return;
         }
         let ok = self
@@ -732,7 +738,8 @@ impl HelicalStation {
         // must not leave it behind (the loop ran it 130,000 times a second
         // until the next command). Later reports are checked as they come.
         self.valve_deadline_spent = true;
-        if !ok {
+        let stale = self.opening_reported_at.is_some_and(|t| t < due);
+        if !ok && !stale {
             let reported = self
                 .opening_reported_pct
                 .map_or("nothing".to_string(), |r| format!("{r:.1} %"));
@@ -762,6 +769,7 @@ impl HelicalStation {
         match (c, reading) {
             (Component::HelicalValve8, Reading::ThrottlePosition { opening_pct }) => {
                 self.opening_reported_pct = Some(opening_pct);
+                self.opening_reported_at = Some(now);
                 self.check_valve(now);
             }
             (

@@ -442,13 +442,31 @@ impl Plant {
     }
 
     /// Advance the physics to `now` and queue the frames due by then.
+    ///
+    /// Called late (the sim's process was not scheduled for several steps),
+    /// the plant steps through the missed time but puts each frame id on
+    /// the bus once, with its latest value: a stalled node sends its present
+    /// state when it runs again, not a burst of its past (which, stamped on
+    /// arrival, would tell a station a valve is still moving after it has
+    /// arrived).
     pub fn handle_timeout(&mut self, now: Duration) {
+        let queued = self.outbox.len();
+        let mut steps = 0usize;
         while self.next_step <= now {
             let t = self.next_step;
             self.now = t;
             self.step(t);
             self.publish(t);
             self.next_step += STEP;
+            steps += 1;
+        }
+        if steps > 1 {
+            let fresh: Vec<CanFrame> = self.outbox.drain(queued..).collect();
+            for (i, f) in fresh.iter().enumerate() {
+                if !fresh[i + 1..].iter().any(|g| g.id() == f.id()) {
+                    self.outbox.push_back(*f);
+                }
+            }
         }
     }
 

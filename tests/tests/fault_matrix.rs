@@ -66,8 +66,11 @@ const fn trip(
     }
 }
 
-/// The travel allowance of the valves (2.5 s) plus a step.
-const TRAVEL_MS: f64 = 2600.0;
+/// The travel allowance of the valves (2.5 s), a valve's report period
+/// (200 ms: the trip waits for a report from after the allowance, so that a
+/// report held back by its node or the bus is not taken for the valve's
+/// state) and a step.
+const TRAVEL_MS: f64 = 2800.0;
 
 const CASES: &[Case] = &[
     Case {

@@ -505,3 +505,73 @@ fn the_transmitter_resolutions_are_checked_by_name() {
         "{problems:?}"
     );
 }
+
+/// Valve 8 is judged on a report from after its travel allowance: its node
+/// silent (under the data timeout) from half a second before the allowance
+/// ends to 0.2 s after, while the valve arrives 0.1 s after the allowance,
+/// is no mismatch, though the last report before the silence disagreed.
+/// The same silence on a valve too slow to arrive trips, at its first
+/// report after the allowance.
+#[test]
+fn valve_8_is_judged_on_a_report_from_after_its_allowance() {
+    use device_sim::fault::Fault;
+    let allowance = Duration::from_secs_f64(HelicalConfig::default().valve_travel_allowance_s);
+    // When HCV8 starts to move to the sweep's second opening (the same in
+    // every run of the seeded scene up to the silence, whatever the valve's
+    // speed): the station's command went at most a plant step before, so
+    // the allowance ends at most a step before `due`.
+    let mut probe = harness(&Scene::load("helical-mud").unwrap());
+    let start = loop {
+        probe.step();
+        let rig = probe.plant.helical(rheo_integration_tests::slot0()).unwrap();
+        if rig.opening_pct < 100.0 - 1e-9 {
+            break probe.now();
+        }
+        assert!(probe.now() < Duration::from_secs(200), "HCV8 never moved");
+    };
+    let due = start + allowance;
+    let silence = Fault {
+        kind: FaultKind::NodeSilent(protocol::Component::HelicalValve8),
+        slot: rheo_integration_tests::slot0(),
+        at: due - Duration::from_millis(500),
+        until: Some(due + Duration::from_millis(200)),
+    };
+    // helical-mud's sweep: 100 %, then 45 %.
+    let target_pct = 45.0;
+    for (arrive_after_s, trips) in [(0.1, false), (5.0, true)] {
+        let mut scene = Scene::load("helical-mud").unwrap();
+        if let Some(hx) = scene.helical.as_mut() {
+            hx.valve_speed_pct_s = (100.0 - target_pct) / (allowance.as_secs_f64() + arrive_after_s);
+        }
+        scene.faults.push(silence.clone());
+        let mut h = harness(&scene);
+        h.run_until(due + Duration::from_secs(3));
+        let mismatch: Vec<_> = h
+            .faults()
+            .into_iter()
+            .filter(|f| matches!(f.interlock, Interlock::ActuatorMismatch { .. }))
+            .cloned()
+            .collect();
+        assert_eq!(
+            !mismatch.is_empty(),
+            trips,
+            "valve arriving {arrive_after_s} s after the allowance: {:?}",
+            h.faults()
+        );
+        assert!(
+            h.faults()
+                .iter()
+                .all(|f| matches!(f.interlock, Interlock::ActuatorMismatch { .. })),
+            "the silence is under the data timeout: {:?}",
+            h.faults()
+        );
+        if let Some(f) = mismatch.first() {
+            assert!(
+                f.at_s >= (due + Duration::from_millis(200)).as_secs_f64() - 0.02,
+                "tripped at {} s on a report from before the silence (allowance over at {} s)",
+                f.at_s,
+                due.as_secs_f64()
+            );
+        }
+    }
+}

@@ -595,10 +595,13 @@ fn four_stations_start_up_time_and_peak_rss() {
     // A few more cycles of both Marsh stations for the reaction times.
     std::thread::sleep(Duration::from_secs(45));
     assert!(daemon.stop("-TERM").success());
-    assert!(
-        daemon.json().iter().all(|v| v["event"] != "fault"),
-        "no fault with four stations"
-    );
+    let faults: Vec<String> = daemon
+        .json()
+        .iter()
+        .filter(|v| v["event"] == "fault")
+        .map(Value::to_string)
+        .collect();
+    assert!(faults.is_empty(), "no fault with four stations: {faults:#?}");
     dump.stop("-INT");
     let text = std::fs::read_to_string(candump_file(&dir)).unwrap();
     let records = protocol::candump::parse_log(&text).expect("candump -l log");

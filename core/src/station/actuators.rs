@@ -127,6 +127,11 @@ struct Actuator {
     /// When the reports began to disagree with the command (`None` while
     /// they agree).
     disagrees_since: Option<Duration>,
+    /// When its last report arrived.
+    heard_at: Option<Duration>,
+    /// Its allowance ended with only an older report in hand: the next
+    /// report decides (no timer until then).
+    awaiting_report: bool,
     alarmed: bool,
 }
 
@@ -179,6 +184,8 @@ impl Actuators {
                     since: now,
                     report: None,
                     disagrees_since: Some(now),
+                    heard_at: None,
+                    awaiting_report: false,
                     alarmed: false,
                 })
                 .collect(),
@@ -230,6 +237,7 @@ impl Actuators {
                 a.want = want;
                 a.since = now;
                 a.alarmed = false;
+                a.awaiting_report = false;
                 if !a.report.is_some_and(|r| r.matches(want)) {
                     a.disagrees_since.get_or_insert(now);
                 } else {
@@ -254,6 +262,7 @@ impl Actuators {
         for a in &mut self.items {
             a.since = now;
             a.alarmed = false;
+            a.awaiting_report = false;
         }
     }
 
@@ -265,6 +274,7 @@ impl Actuators {
     pub fn excuse(&mut self, gap: Duration, now: Duration) {
         let shift = |t: Duration| (t + gap).min(now).max(t);
         for a in &mut self.items {
+            a.awaiting_report = false;
             a.since = shift(a.since);
             a.disagrees_since = a.disagrees_since.map(shift);
         }
@@ -280,6 +290,7 @@ impl Actuators {
     pub fn handle_report(&mut self, now: Duration, component: Component, report: Report) {
         if let Some(a) = self.items.iter_mut().find(|a| a.component == component) {
             a.report = Some(report);
+            a.heard_at = Some(now);
             if report.matches(a.want) {
                 a.alarmed = false;
                 a.disagrees_since = None;
@@ -297,14 +308,26 @@ impl Actuators {
     }
 
     /// Mismatches due at `now` (each reported once until the command changes).
+    ///
+    /// A disagreeing report counts only if it arrived at or after the due
+    /// time: the allowance is over when the actuator *still* says it is
+    /// elsewhere. A report from before (its node or the bus delayed the next
+    /// one) leaves the judgement to the next report; a node that sends none
+    /// is the silence check's. An actuator never heard from trips at its due
+    /// time.
     pub fn check(&mut self, now: Duration) -> Vec<Mismatch> {
         let mut found = Vec::new();
         let due: Vec<Option<Duration>> = self.items.iter().map(|a| self.due(a)).collect();
         for (a, due) in self.items.iter_mut().zip(due) {
-            if a.alarmed || due.is_none_or(|d| now < d) {
+            let Some(due) = due else { continue };
+            if a.alarmed || now < due {
                 continue;
             }
             let ok = a.report.is_some_and(|r| r.matches(a.want));
+            if !ok && a.heard_at.is_some_and(|h| h < due) {
+                a.awaiting_report = true;
+                continue;
+            }
             if !ok {
                 a.alarmed = true;
                 let commanded = match (a.component, a.want) {
@@ -340,7 +363,9 @@ impl Actuators {
     pub fn deadline(&self) -> Duration {
         self.items
             .iter()
-            .filter(|a| !a.alarmed && !a.report.is_some_and(|r| r.matches(a.want)))
+            .filter(|a| {
+                !a.alarmed && !a.awaiting_report && !a.report.is_some_and(|r| r.matches(a.want))
+            })
             .filter_map(|a| self.due(a))
             .fold(self.next_refresh, Duration::min)
     }
@@ -419,10 +444,12 @@ mod tests {
         assert!(a.check(ms(5100)).is_empty());
         a.handle_report(ms(5200), Component::ValveEv6, closed());
         assert!(a.check(ms(5400)).is_empty(), "a glitch is not a mismatch");
-        // EV6 moves on its own and stays moving: a mismatch 300 ms later.
+        // EV6 moves on its own and stays moving: a mismatch at its first
+        // report 300 ms or more later.
         a.handle_report(ms(6000), Component::ValveEv6, moving());
         assert_eq!(a.deadline(), ms(6000) + MISMATCH_DEBOUNCE);
         assert!(a.check(ms(6299)).is_empty());
+        a.handle_report(ms(6300), Component::ValveEv6, moving());
         let m = a.check(ms(6300));
         assert_eq!(m.len(), 1);
         assert_eq!(m[0].component, Component::ValveEv6);
@@ -439,10 +466,39 @@ mod tests {
         a.handle_report(ms(1100), Component::ValveEv6, closed());
         assert_eq!(a.deadline(), ms(3500));
         assert!(a.check(ms(3499)).is_empty());
+        a.handle_report(ms(3500), Component::ValveEv6, closed());
         let m = a.check(ms(3500));
         assert!(
             m.iter().any(|m| m.component == Component::ValveEv6),
             "{m:?}"
         );
+    }
+
+    /// The allowance ends while the last report is older (the node or the
+    /// bus held the next one back: a stalled process, a busy bus): no trip
+    /// on that stale word, and no timer spinning on it; the next report
+    /// decides, a trip if it still disagrees, nothing if the valve arrived.
+    #[test]
+    fn a_report_from_before_the_allowance_ended_does_not_trip_the_next_one_decides() {
+        for arrived in [false, true] {
+            let mut a = settled_at_zero();
+            a.apply(ms(1000), Pattern::FILL, &mut Vec::new());
+            a.handle_report(ms(1100), Component::ValveEv6, moving());
+            assert_eq!(a.deadline(), ms(3500));
+            assert!(a.check(ms(3500)).is_empty(), "the report is from 1.1 s");
+            assert!(a.deadline() > ms(3500), "no timer on a stale report");
+            let late = if arrived {
+                Report::Valve(ValvePosition::Open)
+            } else {
+                moving()
+            };
+            a.handle_report(ms(4700), Component::ValveEv6, late);
+            let m = a.check(ms(4700));
+            assert_eq!(
+                m.iter().any(|m| m.component == Component::ValveEv6),
+                !arrived,
+                "arrived {arrived}: {m:?}"
+            );
+        }
     }
 }
