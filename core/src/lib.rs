@@ -16,6 +16,8 @@
 //! - [`duct`], [`duct_hb`], [`duct_surface`], [`helical_fit`]: the
 //!   duct-flow solvers, their tables, the shipped surfaces the stations'
 //!   tables come from (no solve at start-up), and the helical fit;
+//! - [`profile_fit`]: velocity-profile rheometry (a profile and its driving
+//!   gradient in, the flow curve out);
 //! - [`config`], [`record`]: what goes in and what comes out ([`config`]:
 //!   the station configs and the `rheod run` file, parsed once into types
 //!   and checked by one pure validator with every problem's key path);
@@ -40,6 +42,7 @@ pub mod harness;
 pub mod helical;
 pub mod helical_fit;
 pub mod multi;
+pub mod profile_fit;
 pub mod record;
 pub mod rheology;
 pub mod shared;

@@ -116,6 +116,14 @@ pub enum Flag {
     /// Flow meter 9 still read a flow after control valve 7 went to zero
     /// for a gel's rest (the valve does not shut the line off): no gel.
     GelFlowDidNotStop,
+    /// A velocity profile's two halves differ in scale beyond their noise
+    /// (`rheod analyze profile`): an off-axis beam, a bend upstream or a
+    /// settling mud.
+    ProfileAsymmetric,
+    /// A velocity profile has its maximum off the centre (an entrance
+    /// flow's profile, not a developed one): the fit's values describe no
+    /// developed flow.
+    ProfileNotDeveloped,
 }
 
 /// One pressure step of the fill.

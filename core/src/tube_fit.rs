@@ -88,7 +88,9 @@ impl Model {
         matches!(self, Model::Bingham | Model::HerschelBulkley)
     }
 
-    fn has_n(self) -> bool {
+    /// Whether the law has a free flow behaviour index (power law,
+    /// Herschel–Bulkley).
+    pub fn has_n(self) -> bool {
         matches!(self, Model::PowerLaw | Model::HerschelBulkley)
     }
 
@@ -121,7 +123,8 @@ const I_TY: usize = 0;
 const I_LNK: usize = 1;
 const I_N: usize = 2;
 const I_K: usize = 3;
-const P: usize = 4;
+/// The parameter count of the small fits' arrays (this one's `[τy, ln K, n, k]`).
+pub(crate) const P: usize = 4;
 
 /// `ln γ̇_a` of the law at wall stress `tw` and its partial derivatives.
 #[derive(Debug, Clone, Copy)]
@@ -312,7 +315,7 @@ fn solve(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
 
 /// Solve `a x = b` for a symmetric positive-definite `a` (the damped normal
 /// matrix) by Cholesky; `None` when `a` is not positive definite.
-fn solve_spd(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
+pub(crate) fn solve_spd(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]> {
     // Lower factor L in place: a = L Lᵀ.
     for c in 0..n {
         let row_c = a[c];
@@ -337,6 +340,35 @@ fn solve_spd(mut a: [[f64; P]; P], mut b: [f64; P], n: usize) -> Option<[f64; P]
         b[c] = (b[c] - dot) / a[c][c];
     }
     Some(b)
+}
+
+/// The inverse of the leading `np × np` block of a normal matrix `JᵀJ`
+/// (symmetric, positive semi-definite), formed on its diagonally scaled
+/// form (the columns' magnitudes differ by orders: Pa, ln K, n, m);
+/// infinite entries where it is singular. The profile fit
+/// ([`crate::profile_fit`]) shares it.
+pub(crate) fn invert_normal(a: &[[f64; P]; P], np: usize) -> [[f64; P]; P] {
+    let mut cov = [[f64::INFINITY; P]; P];
+    let mut scale = [1.0; P];
+    for p in 0..np {
+        scale[p] = a[p][p].sqrt().max(1e-300);
+    }
+    let mut sa = [[0.0; P]; P];
+    for p in 0..np {
+        for q in 0..np {
+            sa[p][q] = a[p][q] / (scale[p] * scale[q]);
+        }
+    }
+    for q in 0..np {
+        let mut e = [0.0; P];
+        e[q] = 1.0;
+        if let Some(col) = solve_spd(sa, e, np).or_else(|| solve(sa, e, np)) {
+            for p in 0..np {
+                cov[p][q] = col[p] / (scale[p] * scale[q]);
+            }
+        }
+    }
+    cov
 }
 
 fn free_index(free: &[bool; P]) -> Vec<usize> {
@@ -435,30 +467,7 @@ impl ModelFit {
     /// order); infinite entries where `JᵀJ` is singular.
     fn cov(&self) -> [[f64; P]; P] {
         let np = self.free.iter().filter(|&&f| f).count();
-        let a = &self.normal;
-        let mut cov = [[f64::INFINITY; P]; P];
-        // Invert column by column on the diagonally scaled matrix (the
-        // columns' magnitudes differ by orders: Pa, ln K, n, k).
-        let mut scale = [1.0; P];
-        for p in 0..np {
-            scale[p] = a[p][p].sqrt().max(1e-300);
-        }
-        let mut sa = [[0.0; P]; P];
-        for p in 0..np {
-            for q in 0..np {
-                sa[p][q] = a[p][q] / (scale[p] * scale[q]);
-            }
-        }
-        for q in 0..np {
-            let mut e = [0.0; P];
-            e[q] = 1.0;
-            if let Some(col) = solve_spd(sa, e, np).or_else(|| solve(sa, e, np)) {
-                for p in 0..np {
-                    cov[p][q] = col[p] / (scale[p] * scale[q]);
-                }
-            }
-        }
-        cov
+        invert_normal(&self.normal, np)
     }
 
     /// Standard deviation of a parameter from the (unscaled) covariance.
@@ -775,18 +784,43 @@ fn adequate(d: &Data, f: &ModelFit) -> bool {
     }
 }
 
+/// What the nested tests need of a candidate fit: its law, its χ² (with
+/// unit weights when the noise is unknown) and its degrees of freedom.
+/// The tube's fits and the velocity profile's ([`crate::profile_fit`])
+/// choose their model by the same rule through it.
+pub(crate) trait Candidate {
+    /// Which law.
+    fn law(&self) -> Model;
+    /// χ² at the optimum.
+    fn chi2(&self) -> f64;
+    /// Points minus fitted parameters.
+    fn dof(&self) -> usize;
+}
+
+impl Candidate for ModelFit {
+    fn law(&self) -> Model {
+        self.model
+    }
+    fn chi2(&self) -> f64 {
+        self.chi2
+    }
+    fn dof(&self) -> usize {
+        self.dof
+    }
+}
+
 /// p-value of "the richer model fits no better" between nested fits.
-fn nested_p(simple: &ModelFit, rich: &ModelFit, noise_known: bool) -> f64 {
-    let extra = rich.model.parameters() - simple.model.parameters();
-    let delta = (simple.chi2 - rich.chi2).max(0.0);
+fn nested_p<C: Candidate>(simple: &C, rich: &C, noise_known: bool) -> f64 {
+    let extra = rich.law().parameters() - simple.law().parameters();
+    let delta = (simple.chi2() - rich.chi2()).max(0.0);
     if noise_known {
         return stats::chi2_p_value(delta, extra);
     }
-    if rich.dof == 0 {
+    if rich.dof() == 0 {
         return 1.0;
     }
-    let nu = rich.dof as f64;
-    let f = (delta / extra as f64) / (rich.chi2 / nu).max(1e-300);
+    let nu = rich.dof() as f64;
+    let f = (delta / extra as f64) / (rich.chi2() / nu).max(1e-300);
     if extra == 1 {
         stats::f1_p_value(f, nu)
     } else {
@@ -795,8 +829,42 @@ fn nested_p(simple: &ModelFit, rich: &ModelFit, noise_known: bool) -> f64 {
 }
 
 /// Whether `rich` (a superset of `simple`'s parameters) beats `simple`.
-fn beats(rich: Option<&ModelFit>, simple: &ModelFit, noise_known: bool) -> bool {
+fn beats<C: Candidate>(rich: Option<&C>, simple: &C, noise_known: bool) -> bool {
     rich.is_some_and(|r| nested_p(simple, r, noise_known) < NESTED_TEST_LEVEL)
+}
+
+/// The simplest candidate no richer one beats at [`NESTED_TEST_LEVEL`]:
+/// from the Newtonian fit (else the Bingham one, when only laws with a
+/// yield stress were fitted), the power law or Bingham if one beats it
+/// (the better of the two if both do), then Herschel–Bulkley if it beats
+/// that. `None` with neither a Newtonian nor a Bingham candidate.
+pub(crate) fn choose<C: Candidate>(candidates: &[C], noise_known: bool) -> Option<&C> {
+    let get = |md: Model| candidates.iter().find(|f| f.law() == md);
+    let nk = noise_known;
+    let base = get(Model::Newtonian).or_else(|| get(Model::Bingham))?;
+    let pl = get(Model::PowerLaw);
+    let bi = get(Model::Bingham);
+    let hb = get(Model::HerschelBulkley);
+    let pl_wins = pl.is_some_and(|p| p.law() != base.law() && beats(Some(p), base, nk));
+    let bi_wins = bi.is_some_and(|b| b.law() != base.law() && beats(Some(b), base, nk));
+    let level2 = match (pl, bi, pl_wins, bi_wins) {
+        // Both beat the Newtonian fit: the better of the two.
+        (Some(p), Some(b), true, true) => {
+            if p.chi2() <= b.chi2() {
+                p
+            } else {
+                b
+            }
+        }
+        (Some(p), _, true, false) => p,
+        (_, Some(b), false, true) => b,
+        _ => base,
+    };
+    Some(if beats(hb, level2, nk) {
+        hb.unwrap_or(level2)
+    } else {
+        level2
+    })
 }
 
 /// A fitted and chosen model with the outputs' uncertainties.
@@ -947,32 +1015,8 @@ pub fn fit(steps: &[StepMeans], setup: &FlowCurveSetup) -> Option<TubeFit> {
     }
     let get = |md: Model| candidates.iter().find(|f| f.model == md);
     let nk = setup.noise_known;
-    // Choose: the simplest model no richer one beats.
-    let base = get(Model::Newtonian).or_else(|| get(Model::Bingham))?;
-    let pl = get(Model::PowerLaw);
-    let bi = get(Model::Bingham);
-    let hb = get(Model::HerschelBulkley);
-    let pl_wins = pl.is_some_and(|p| p.model != base.model && beats(Some(p), base, nk));
-    let bi_wins = bi.is_some_and(|b| b.model != base.model && beats(Some(b), base, nk));
-    let level2 = match (pl_wins, bi_wins) {
-        (true, true) => {
-            // Both beat the Newtonian fit: the better of the two.
-            let (p, b) = (pl.unwrap_or(base), bi.unwrap_or(base));
-            if p.chi2 <= b.chi2 {
-                p
-            } else {
-                b
-            }
-        }
-        (true, false) => pl.unwrap_or(base),
-        (false, true) => bi.unwrap_or(base),
-        (false, false) => base,
-    };
-    let chosen = if beats(hb, level2, nk) {
-        hb.unwrap_or(level2)
-    } else {
-        level2
-    };
+    let chosen = choose(&candidates, nk)?;
+    let (pl, hb) = (get(Model::PowerLaw), get(Model::HerschelBulkley));
     // Could `n` have been told? The richest fit with a free n says.
     // (With unknown noise its covariance is scaled by its own scatter.)
     let richest_n = hb.or(pl);

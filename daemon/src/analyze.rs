@@ -43,6 +43,12 @@ pub enum AnalyzeError {
     /// No usable step.
     #[error("no step with positive flow and pressure drop")]
     NoSteps,
+    /// A file with a header and no data row.
+    #[error("{path}: no data rows after the header")]
+    NoRows {
+        /// Path.
+        path: String,
+    },
     /// A row that did not flow has a higher wall stress than one that did:
     /// no yield stress can explain both.
     #[error("a row with no flow at Δp = {no_flow_dp_pa} Pa is above a flowing row at Δp = {flowing_dp_pa} Pa: no yield stress explains both")]
@@ -286,6 +292,44 @@ pub fn parse_helical_csv(
     }
     if pts.is_empty() {
         return Err(AnalyzeError::NoSteps);
+    }
+    Ok(pts)
+}
+
+/// Parse the CSV of `analyze profile`: `position_m,velocity_m_s` and,
+/// optionally, `velocity_std_m_s` (for every row or none: an empty field
+/// where others have one is refused by the analysis).
+pub fn parse_profile_csv(
+    path: &str,
+    text: &str,
+) -> Result<Vec<rheo_core::profile_fit::ProfilePoint>, AnalyzeError> {
+    let rows = parse_table(
+        path,
+        text,
+        &["position_m", "velocity_m_s"],
+        &["velocity_std_m_s"],
+    )?;
+    let mut pts = Vec::with_capacity(rows.len());
+    for (line, r) in rows {
+        if let Some(s) = r[2] {
+            if s <= 0.0 {
+                return Err(AnalyzeError::Csv {
+                    path: path.to_string(),
+                    line,
+                    message: format!("velocity_std_m_s must be positive, got {s}"),
+                });
+            }
+        }
+        pts.push(rheo_core::profile_fit::ProfilePoint {
+            position_m: r[0].unwrap_or(0.0),
+            velocity_m_s: r[1].unwrap_or(0.0),
+            velocity_std_m_s: r[2],
+        });
+    }
+    if pts.is_empty() {
+        return Err(AnalyzeError::NoRows {
+            path: path.to_string(),
+        });
     }
     Ok(pts)
 }

@@ -216,6 +216,56 @@ pub enum Analyze {
     /// CSV columns flow_m3_s,dp_pa[,dp2_pa], optionally with standard errors
     /// flow_sem_m3_s,dp_sem_pa[,dp2_sem_pa,dp_dp2_cov_pa2].
     Helical(AnalyzeHelicalArgs),
+    /// Fit the flow curve to a velocity profile across a slot or a pipe.
+    ///
+    /// CSV columns position_m,velocity_m_s[,velocity_std_m_s] (positions
+    /// from any origin: the centre is found). Under a known driving
+    /// gradient (--dp-per-m, or --body-force for a flow driven by gravity)
+    /// the whole profile is fitted with the stations' laws and model choice;
+    /// points next to the walls (--wall-band) and outliers (--outlier-z) are
+    /// left out, a lopsided or undeveloped profile is flagged, and the
+    /// report's eq 3.8 estimate (v_max/v_av) is given beside the fit.
+    Profile(AnalyzeProfileArgs),
+}
+
+/// The channel of `rheod analyze profile`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProfileGeometry {
+    /// Parallel plates (a narrow slot): give --width.
+    Slot,
+    /// A round pipe, the profile along a diameter: give --diameter.
+    Pipe,
+}
+
+/// `rheod analyze profile`.
+#[derive(Debug, Args)]
+#[command(group(clap::ArgGroup::new("size").required(true).args(["width", "diameter"])))]
+#[command(group(clap::ArgGroup::new("drive").required(true).args(["dp_per_m", "body_force"])))]
+pub struct AnalyzeProfileArgs {
+    /// The channel.
+    #[arg(long, value_enum)]
+    pub geometry: ProfileGeometry,
+    /// Slot width wall to wall, m (--geometry slot).
+    #[arg(long, value_name = "M", value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub width: Option<f64>,
+    /// Pipe inner diameter, m (--geometry pipe).
+    #[arg(long, value_name = "M", value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub diameter: Option<f64>,
+    /// Pressure gradient driving the flow, −dp/dx, Pa/m.
+    #[arg(long, value_name = "PA_M", value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub dp_per_m: Option<f64>,
+    /// Body force driving the flow, ρg, N/m³ (Pa/m).
+    #[arg(long, value_name = "RHO_G", value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub body_force: Option<f64>,
+    /// The band next to each wall left out, as a fraction of the half-width.
+    #[arg(long, value_name = "FRACTION", default_value_t = rheo_core::profile_fit::WALL_BAND_FRACTION, value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub wall_band: f64,
+    /// Residual beyond which a point is an outlier, in robust standard deviations.
+    #[arg(long, value_name = "Z", default_value_t = rheo_core::profile_fit::OUTLIER_Z, value_parser = number::<f64>, allow_negative_numbers = true)]
+    pub outlier_z: f64,
+    /// The profile.
+    #[arg(long, value_name = "FILE.csv")]
+    pub input: PathBuf,
 }
 
 /// `rheod analyze poiseuille`.
@@ -366,6 +416,77 @@ mod tests {
             assert_eq!((a.diameter, a.length), (0.004, 2.0));
             assert_eq!(a.input, PathBuf::from("a.csv"));
         }
+    }
+
+    #[test]
+    fn analyze_profile_needs_a_size_and_a_drive() {
+        let ok = parse(&[
+            "analyze",
+            "profile",
+            "--geometry",
+            "pipe",
+            "--diameter",
+            "0.02",
+            "--body-force",
+            "9810",
+            "--input",
+            "p.csv",
+        ])
+        .unwrap();
+        let Command::Analyze(Analyze::Profile(a)) = ok.command else {
+            panic!("not analyze profile");
+        };
+        assert_eq!(a.geometry, ProfileGeometry::Pipe);
+        assert_eq!(
+            (a.diameter, a.body_force, a.dp_per_m),
+            (Some(0.02), Some(9810.0), None)
+        );
+        assert_eq!(a.wall_band, rheo_core::profile_fit::WALL_BAND_FRACTION);
+        let e = parse(&[
+            "analyze",
+            "profile",
+            "--geometry",
+            "slot",
+            "--dp-per-m",
+            "100",
+            "--input",
+            "p.csv",
+        ])
+        .unwrap_err();
+        assert!(e.to_string().contains("--width"), "{e}");
+        let e = parse(&[
+            "analyze",
+            "profile",
+            "--geometry",
+            "slot",
+            "--width",
+            "0.01",
+            "--dp-per-m",
+            "1",
+            "--body-force",
+            "2",
+            "--input",
+            "p.csv",
+        ])
+        .unwrap_err();
+        assert_eq!(e.kind(), ErrorKind::ArgumentConflict, "{e}");
+        let e = parse(&[
+            "analyze",
+            "profile",
+            "--geometry",
+            "duct",
+            "--width",
+            "1",
+            "--dp-per-m",
+            "1",
+            "--input",
+            "p",
+        ])
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("slot") && e.to_string().contains("pipe"),
+            "{e}"
+        );
     }
 
     #[test]

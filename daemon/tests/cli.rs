@@ -1021,3 +1021,104 @@ fn demo_http_with_a_scene_configures_the_station_for_its_rig() {
     assert!(v["viscosity_pa_s"].as_f64().is_some(), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `analyze profile` end to end: a Bingham fluid's profile across a slot
+/// (τy 1.5 Pa, plastic viscosity 0.03 Pa·s, G 1000 Pa/m, 10 mm wide),
+/// written with its origin 0.4 mm off the centre and one outlier. The law,
+/// τy and the plug width come out with their σ; a bad row is named by its
+/// line; a missing file and a bad geometry are clear errors.
+#[test]
+fn analyze_profile_fits_a_plug_and_names_bad_input() {
+    let dir = scratch("analyze-profile");
+    let (ty, mu, g, h) = (1.5_f64, 0.03_f64, 1000.0_f64, 0.005_f64);
+    let s0 = ty / g;
+    // v(s) for the Bingham slot, written out from the momentum balance.
+    let v = |s: f64| {
+        let s = s.max(s0);
+        g / (2.0 * mu) * ((h - s0).powi(2) - (s - s0).powi(2))
+    };
+    let mut text = String::from("# a profile\nposition_m,velocity_m_s,velocity_std_m_s\n");
+    for i in 0..80 {
+        let y = -h + (i as f64 + 0.5) * 2.0 * h / 80.0;
+        // A deterministic wobble at 0.2 % of the centre velocity.
+        let wobble = 0.002 * v(0.0) * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
+        let vel = if i == 37 {
+            0.2 * v(y.abs())
+        } else {
+            v(y.abs()) + wobble
+        };
+        text += &format!("{},{vel},{}\n", y + 4e-4, 0.002 * v(0.0));
+    }
+    let good = dir.join("profile.csv");
+    std::fs::write(&good, &text).unwrap();
+    let args = |input: &str| {
+        vec![
+            "analyze".to_string(),
+            "profile".into(),
+            "--geometry".into(),
+            "slot".into(),
+            "--width".into(),
+            "0.01".into(),
+            "--dp-per-m".into(),
+            "1000".into(),
+            "--input".into(),
+            input.into(),
+        ]
+    };
+    let run = |a: &[String]| rheod(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let out = run(&args(good.to_str().unwrap()));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["model"], "bingham", "{r}");
+    assert_eq!(r["geometry"], "slot");
+    let (est, sd) = (
+        r["yield_stress_pa"].as_f64().unwrap(),
+        r["yield_stress_std_pa"].as_f64().unwrap(),
+    );
+    assert!((est - ty).abs() < 4.0 * sd && sd < 0.1, "τy {est} ± {sd}");
+    assert!((r["centre_m"].as_f64().unwrap() - 4e-4).abs() < 1e-5, "{r}");
+    assert!(
+        (r["plug_width_m"].as_f64().unwrap() - 2.0 * s0).abs() < 2e-4,
+        "{r}"
+    );
+    assert_eq!(r["points"]["outliers"], 1, "{r}");
+    assert!(r["eq_3_8"]["velocity_ratio"].as_f64().unwrap() > 1.0);
+    for key in [
+        "flow_behaviour_n",
+        "consistency_k_pa_sn",
+        "consistency_k_std_pa_sn",
+    ] {
+        assert!(r[key].is_number(), "{key}: {r}");
+    }
+
+    let bad = dir.join("bad.csv");
+    std::fs::write(&bad, "position_m,velocity_m_s\n0.001,0.1\n0.002,fast\n").unwrap();
+    let out = run(&args(bad.to_str().unwrap()));
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("bad.csv line 3") && err.contains("velocity_m_s"),
+        "{err}"
+    );
+
+    let few = dir.join("few.csv");
+    std::fs::write(&few, "position_m,velocity_m_s\n0.001,0.1\n0.002,0.09\n").unwrap();
+    let out = run(&args(few.to_str().unwrap()));
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("few.csv") && err.contains("at least"), "{err}");
+
+    let mut pipe_with_width = args(good.to_str().unwrap());
+    pipe_with_width[3] = "pipe".into();
+    let out = run(&pipe_with_width);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--diameter"));
+
+    let out = run(&args(dir.join("missing.csv").to_str().unwrap()));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("missing.csv"));
+}

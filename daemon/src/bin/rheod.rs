@@ -803,6 +803,40 @@ fn run(command: Command) -> Result<(), String> {
             println!("{out}");
             Ok(())
         }
+        Command::Analyze(cli::Analyze::Profile(a)) => {
+            use rheo_core::profile_fit::{Geometry, ProfileSetup};
+            // clap's groups make one of each pair present.
+            let geometry = match (a.geometry, a.width, a.diameter) {
+                (cli::ProfileGeometry::Slot, Some(width_m), None) => Geometry::Slot { width_m },
+                (cli::ProfileGeometry::Pipe, None, Some(diameter_m)) => {
+                    Geometry::Pipe { diameter_m }
+                }
+                (cli::ProfileGeometry::Slot, _, _) => {
+                    return Err(
+                        "--geometry slot takes --width (wall to wall, m), not --diameter".into(),
+                    )
+                }
+                (cli::ProfileGeometry::Pipe, _, _) => {
+                    return Err("--geometry pipe takes --diameter (m), not --width".into())
+                }
+            };
+            let gradient = a.dp_per_m.or(a.body_force).unwrap_or(f64::NAN);
+            let setup = ProfileSetup {
+                wall_band_fraction: a.wall_band,
+                outlier_z: a.outlier_z,
+                ..ProfileSetup::new(geometry, gradient)
+            };
+            let path = a.input.display().to_string();
+            let text = read_input(&a.input)?;
+            let points = analyze::parse_profile_csv(&path, &text).map_err(|e| e.to_string())?;
+            let out = rheo_core::profile_fit::analyse(&points, &setup)
+                .map_err(|e| format!("{path}: {e}"))?;
+            println!(
+                "{}",
+                serde_json::to_string(&out).map_err(|e| e.to_string())?
+            );
+            Ok(())
+        }
         Command::Analyze(cli::Analyze::Poiseuille(a)) => {
             let (d, l, rho) = (a.diameter, a.length, a.density);
             let path = a.input.display().to_string();
