@@ -523,7 +523,10 @@ fn valve_8_is_judged_on_a_report_from_after_its_allowance() {
     let mut probe = harness(&Scene::load("helical-mud").unwrap());
     let start = loop {
         probe.step();
-        let rig = probe.plant.helical(rheo_integration_tests::slot0()).unwrap();
+        let rig = probe
+            .plant
+            .helical(rheo_integration_tests::slot0())
+            .unwrap();
         if rig.opening_pct < 100.0 - 1e-9 {
             break probe.now();
         }
@@ -541,9 +544,10 @@ fn valve_8_is_judged_on_a_report_from_after_its_allowance() {
     for (arrive_after_s, trips) in [(0.1, false), (5.0, true)] {
         let mut scene = Scene::load("helical-mud").unwrap();
         if let Some(hx) = scene.helical.as_mut() {
-            hx.valve_speed_pct_s = (100.0 - target_pct) / (allowance.as_secs_f64() + arrive_after_s);
+            hx.valve_speed_pct_s =
+                (100.0 - target_pct) / (allowance.as_secs_f64() + arrive_after_s);
         }
-        scene.faults.push(silence.clone());
+        scene.faults.push(silence);
         let mut h = harness(&scene);
         h.run_until(due + Duration::from_secs(3));
         let mismatch: Vec<_> = h

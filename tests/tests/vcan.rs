@@ -601,7 +601,10 @@ fn four_stations_start_up_time_and_peak_rss() {
         .filter(|v| v["event"] == "fault")
         .map(Value::to_string)
         .collect();
-    assert!(faults.is_empty(), "no fault with four stations: {faults:#?}");
+    assert!(
+        faults.is_empty(),
+        "no fault with four stations: {faults:#?}"
+    );
     dump.stop("-INT");
     let text = std::fs::read_to_string(candump_file(&dir)).unwrap();
     let records = protocol::candump::parse_log(&text).expect("candump -l log");
