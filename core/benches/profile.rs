@@ -1,0 +1,308 @@
+//! Velocity-profile rheometry (`profile_fit::analyse`): accuracy and time
+//! against the number of points in the profile.
+//!
+//! Data: `tests/profile_truth` (the momentum balance integrated
+//! numerically, not the fit's closed form) for three fluids, as a
+//! profiler gives them: 1 % noise (σ known to the fit), the band within
+//! 8 % of each wall reading 10 % of the centre velocity too high, an origin
+//! 0.3 mm off the centre and every 16th point an outlier; `SEEDS` seeds per
+//! fluid and point count.
+//!
+//! Measured: the share of runs that told the fluid's law; over those, the
+//! 95th percentile of |error| of `n`, of `K` (%) and of `τy` (% of the
+//! wall stress); the share of the stated values (n, K, τy and the wall
+//! shear rate) within 2 σ of their truth; and the median time of one
+//! analysis. Writes `docs/profile-accuracy.csv` and the chart
+//! `docs/profile-accuracy.svg`.
+//!
+//! `cargo bench -p rheo-core --bench profile` (about a minute on 2 cores);
+//! `PROFILE_SEEDS=10` for a quick look.
+
+#[path = "../tests/profile_truth/mod.rs"]
+mod profile_truth;
+mod svg;
+
+use profile_truth::{measure, Profiler, Truth};
+use rheo_core::profile_fit::{analyse, Geometry, ProfilePoint, ProfileSetup};
+use rheo_core::tube_fit::Model;
+use std::fmt::Write as _;
+use std::time::Instant;
+
+const POINTS: [usize; 8] = [16, 24, 32, 48, 64, 128, 256, 512];
+
+struct Row {
+    fluid: &'static str,
+    points: usize,
+    runs: usize,
+    told: usize,
+    n_p95: f64,
+    k_p95_pct: f64,
+    ty_p95_pct: f64,
+    within_2_sigma: f64,
+    time_us: f64,
+}
+
+fn p95(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() as f64 * 0.95).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+fn fluids() -> [(&'static str, Truth, Model); 3] {
+    [
+        (
+            "power law, pipe (n 0.55)",
+            Truth {
+                yield_stress_pa: 0.0,
+                k_pa_sn: 0.3,
+                n: 0.55,
+                h_m: 0.0125,
+                c: 2.0,
+                g_pa_m: 1500.0,
+            },
+            Model::PowerLaw,
+        ),
+        (
+            "Bingham, slot (τy 24 % of τw)",
+            Truth {
+                yield_stress_pa: 1.2,
+                k_pa_sn: 0.03,
+                n: 1.0,
+                h_m: 0.005,
+                c: 1.0,
+                g_pa_m: 1000.0,
+            },
+            Model::Bingham,
+        ),
+        (
+            "Herschel–Bulkley, pipe (τy 30 %, n 0.6)",
+            Truth {
+                yield_stress_pa: 3.0,
+                k_pa_sn: 0.5,
+                n: 0.6,
+                h_m: 0.01,
+                c: 2.0,
+                g_pa_m: 2000.0,
+            },
+            Model::HerschelBulkley,
+        ),
+    ]
+}
+
+fn main() {
+    let seeds: u64 = std::env::var("PROFILE_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(40);
+    let started = Instant::now();
+    let mut rows = Vec::new();
+    for (fluid, t, law) in fluids() {
+        let geometry = if t.c == 1.0 {
+            Geometry::Slot {
+                width_m: 2.0 * t.h_m,
+            }
+        } else {
+            Geometry::Pipe {
+                diameter_m: 2.0 * t.h_m,
+            }
+        };
+        let setup = ProfileSetup::new(geometry, t.g_pa_m);
+        for points in POINTS {
+            let (mut en, mut ek, mut ety) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut told, mut within, mut stated) = (0, 0, 0);
+            let mut times = Vec::new();
+            for seed in 0..seeds {
+                let p = Profiler {
+                    points,
+                    centre_m: 3e-4,
+                    wall_bias: (0.08, 0.1),
+                    outlier_every: 16,
+                    ..Profiler::default()
+                };
+                let pts: Vec<ProfilePoint> = measure(&t, &p, 1000 + seed)
+                    .into_iter()
+                    .map(
+                        |(position_m, velocity_m_s, velocity_std_m_s)| ProfilePoint {
+                            position_m,
+                            velocity_m_s,
+                            velocity_std_m_s,
+                        },
+                    )
+                    .collect();
+                let t0 = Instant::now();
+                let a = analyse(&pts, &setup);
+                times.push(t0.elapsed().as_secs_f64() * 1e6);
+                let Ok(a) = a else { continue };
+                if a.model != Some(law) {
+                    continue;
+                }
+                told += 1;
+                let (n, k) = (
+                    a.flow_behaviour_n.unwrap_or(f64::NAN),
+                    a.consistency_k_pa_sn.unwrap_or(f64::NAN),
+                );
+                en.push((n - t.n).abs());
+                ek.push(100.0 * (k / t.k_pa_sn - 1.0).abs());
+                ety.push(
+                    100.0 * (a.yield_stress_pa - t.yield_stress_pa).abs() / t.wall_stress_pa(),
+                );
+                for (est, sd, truth) in [
+                    (Some(n), a.flow_behaviour_n_std, t.n),
+                    (Some(k), a.consistency_k_std_pa_sn, t.k_pa_sn),
+                    (
+                        Some(a.yield_stress_pa),
+                        a.yield_stress_std_pa,
+                        t.yield_stress_pa,
+                    ),
+                    (
+                        Some(a.wall_shear_rate_1_s),
+                        a.wall_shear_rate_std_1_s,
+                        t.wall_rate_1_s(),
+                    ),
+                ] {
+                    if let (Some(e), Some(s)) = (est, sd) {
+                        stated += 1;
+                        within += usize::from((e - truth).abs() <= 2.0 * s);
+                    }
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            let row = Row {
+                fluid,
+                points,
+                runs: seeds as usize,
+                told,
+                n_p95: p95(&mut en),
+                k_p95_pct: p95(&mut ek),
+                ty_p95_pct: p95(&mut ety),
+                within_2_sigma: within as f64 / stated.max(1) as f64,
+                time_us: times[times.len() / 2],
+            };
+            println!(
+                "{fluid:42} {points:4} points: law told {told}/{seeds}, p95 |Δn| {:.4}, |ΔK| {:.2} %, |Δτy| {:.2} % τw, {:.1} % within 2σ, {:.0} µs",
+                row.n_p95,
+                row.k_p95_pct,
+                row.ty_p95_pct,
+                100.0 * row.within_2_sigma,
+                row.time_us
+            );
+            rows.push(row);
+        }
+    }
+    let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
+    let mut csv = String::from(
+        "fluid,points,runs,law_told,n_abs_err_p95,k_rel_err_p95_pct,yield_err_p95_pct_of_wall_stress,within_2_sigma,median_time_us\n",
+    );
+    for r in &rows {
+        let _ = writeln!(
+            csv,
+            "\"{}\",{},{},{},{:.5},{:.3},{:.3},{:.3},{:.1}",
+            r.fluid,
+            r.points,
+            r.runs,
+            r.told,
+            r.n_p95,
+            r.k_p95_pct,
+            r.ty_p95_pct,
+            r.within_2_sigma,
+            r.time_us
+        );
+    }
+    std::fs::write(format!("{docs}/profile-accuracy.csv"), csv).expect("write the CSV");
+    std::fs::write(format!("{docs}/profile-accuracy.svg"), chart(&rows)).expect("write the chart");
+    println!(
+        "wrote docs/profile-accuracy.csv and .svg in {:.0} s",
+        started.elapsed().as_secs_f64()
+    );
+}
+
+/// Four panels against the number of points (log): p95 |Δn|, p95 |ΔK| (%),
+/// p95 |Δτy| (% of τw) and the median time per analysis; a line per fluid.
+fn chart(rows: &[Row]) -> String {
+    let (pw, ph, m) = (330.0, 300.0, 58.0);
+    type Pick = fn(&Row) -> f64;
+    let panels: [(&str, Pick); 4] = [
+        ("n: p95 |error|", |r| r.n_p95),
+        ("K: p95 |error| (%)", |r| r.k_p95_pct),
+        ("τy: p95 |error| (% of τw)", |r| r.ty_p95_pct),
+        ("median time per analysis (µs)", |r| r.time_us),
+    ];
+    let colours = ["#1b9e77", "#d95f02", "#7570b3"];
+    let fluids: Vec<&str> = {
+        let mut f: Vec<&str> = rows.iter().map(|r| r.fluid).collect();
+        f.dedup();
+        f
+    };
+    let (w, h) = (panels.len() as f64 * pw, ph + 80.0);
+    let mut s = String::new();
+    svg::page(
+        &mut s,
+        w,
+        h,
+        11.0,
+        "Velocity-profile fit: accuracy and time against the number of profile points",
+    );
+    for (k, f) in fluids.iter().enumerate() {
+        let lx = 20.0 + 300.0 * k as f64;
+        let _ = writeln!(
+            s,
+            r#"<rect x="{lx}" y="36" width="12" height="4" fill="{}"/><text x="{}" y="42">{f}</text>"#,
+            colours[k % 3],
+            lx + 16.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        r##"<text x="20" y="60" fill="#555">1 % noise (σ known), wall bands biased, origin 0.3 mm off centre, every 16th point an outlier; runs that told the law</text>"##
+    );
+    let (x0, x1) = (POINTS[0] as f64, POINTS[POINTS.len() - 1] as f64);
+    for (pi, (panel, pick)) in panels.iter().enumerate() {
+        let ox = pi as f64 * pw;
+        let oy = 70.0;
+        let vals: Vec<f64> = rows
+            .iter()
+            .map(pick)
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .collect();
+        let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = vals.iter().copied().fold(0.0, f64::max);
+        let (e0, e1) = svg::decades(lo, hi);
+        let x =
+            |p: f64| ox + m + (p.log10() - x0.log10()) / (x1.log10() - x0.log10()) * (pw - 1.5 * m);
+        let y = |v: f64| oy + ph - m - (v.log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m);
+        svg::log_panel(&mut s, panel, ox, oy, pw, m, (e0, e1), y);
+        for p in POINTS {
+            let px = x(p as f64);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{px:.1}" y1="{}" x2="{px:.1}" y2="{}" stroke="#eee"/><text x="{px:.1}" y="{}" text-anchor="middle">{p}</text>"##,
+                oy + 0.6 * m,
+                oy + ph - m,
+                oy + ph - m + 14.0
+            );
+        }
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">points in the profile</text>"#,
+            ox + pw / 2.0,
+            oy + ph - m + 30.0
+        );
+        for (k, f) in fluids.iter().enumerate() {
+            let line: Vec<String> = rows
+                .iter()
+                .filter(|r| r.fluid == *f && pick(r).is_finite() && pick(r) > 0.0)
+                .map(|r| format!("{:.1},{:.1}", x(r.points as f64), y(pick(r))))
+                .collect();
+            let _ = writeln!(
+                s,
+                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
+                line.join(" "),
+                colours[k % 3]
+            );
+        }
+    }
+    s.push_str("</svg>\n");
+    s
+}
