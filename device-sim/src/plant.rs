@@ -444,29 +444,19 @@ impl Plant {
     /// Advance the physics to `now` and queue the frames due by then.
     ///
     /// Called late (the sim's process was not scheduled for several steps),
-    /// the plant steps through the missed time but puts each frame id on
-    /// the bus once, with its latest value: a stalled node sends its present
-    /// state when it runs again, not a burst of its past (which, stamped on
-    /// arrival, would tell a station a valve is still moving after it has
-    /// arrived).
+    /// the plant steps through the missed time (the physics and the
+    /// sensors' lags at every step) but sends only at the last step: each
+    /// node that was due sends its present reading once, as a stalled node
+    /// does when it runs again, with its sequence number one on. A burst of
+    /// its past, stamped on arrival, would tell a station a valve is still
+    /// moving after it has arrived.
     pub fn handle_timeout(&mut self, now: Duration) {
-        let queued = self.outbox.len();
-        let mut steps = 0usize;
         while self.next_step <= now {
             let t = self.next_step;
             self.now = t;
             self.step(t);
-            self.publish(t);
+            self.publish(t, t + STEP > now);
             self.next_step += STEP;
-            steps += 1;
-        }
-        if steps > 1 {
-            let fresh: Vec<CanFrame> = self.outbox.drain(queued..).collect();
-            for (i, f) in fresh.iter().enumerate() {
-                if !fresh[i + 1..].iter().any(|g| g.id() == f.id()) {
-                    self.outbox.push_back(*f);
-                }
-            }
         }
     }
 
@@ -523,7 +513,9 @@ impl Plant {
         self.faults.onsets().map(|(f, o)| (*f, o)).collect()
     }
 
-    fn publish(&mut self, t: Duration) {
+    /// The sensors' lags at step `t`, and with `emit` the frames due by
+    /// then (a node due more than once since it last sent sends once).
+    fn publish(&mut self, t: Duration, emit: bool) {
         let line = self.line_pressure_pa;
         let gas = self.separated_gas_m3_s;
         for ri in 0..self.rigs.len() {
@@ -540,9 +532,14 @@ impl Plant {
                     None => truth,
                 };
                 inst.lagged = Some(lagged);
+                if !emit {
+                    continue;
+                }
                 let silent = faults.contains(&FaultKind::NodeSilent(c));
                 if inst.next_heartbeat <= t {
-                    inst.next_heartbeat += Duration::from_millis(inst.params.heartbeat_ms);
+                    while inst.next_heartbeat <= t {
+                        inst.next_heartbeat += Duration::from_millis(inst.params.heartbeat_ms);
+                    }
                     if !silent && !faults.contains(&FaultKind::HeartbeatLost(c)) {
                         let hb = Message::Heartbeat {
                             node: inst.node,
@@ -556,7 +553,9 @@ impl Plant {
                 if inst.next_publish > t {
                     continue;
                 }
-                inst.next_publish += Duration::from_millis(inst.params.period_ms);
+                while inst.next_publish <= t {
+                    inst.next_publish += Duration::from_millis(inst.params.period_ms);
+                }
                 if silent || inst.state != NmtState::Operational {
                     continue;
                 }
@@ -598,6 +597,9 @@ impl Plant {
                     self.outbox.push_back(frame);
                 }
             }
+        }
+        if !emit {
+            return;
         }
         self.chatter(t);
         // Bus faults act on what the plant sends. Frames held back whose

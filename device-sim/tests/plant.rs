@@ -462,3 +462,74 @@ fn a_thixotropic_mud_breaks_through_at_its_gel_strength() {
     }
     assert!(onsets[1] > 2.0 * onsets[0], "{onsets:?}");
 }
+
+/// A plant stepped late (its process not scheduled for 1.5 s) sends each
+/// node's present state once, not a burst of its past: after the stall EV6
+/// reports open once (it arrived during the stall), every measuring node
+/// sends one frame with its sequence number one past its last, and the
+/// physics ran through the stall (the same level as a plant stepped on time).
+#[test]
+fn a_late_plant_sends_each_node_once_with_its_present_state() {
+    let scene = quiet_oil();
+    let (mut late, mut on_time) = (
+        Plant::new(&scene, &[slot0()]),
+        Plant::new(&scene, &[slot0()]),
+    );
+    let seq_of = |frames: &[CanFrame]| {
+        let mut last = std::collections::BTreeMap::new();
+        for f in frames {
+            if let Ok(Message::Measurement { node, seq, .. }) = Message::try_from(f) {
+                last.insert(node.id(), seq);
+            }
+        }
+        last
+    };
+    let last_seq = seq_of(&run(&mut late, 1.0));
+    run(&mut on_time, 1.0);
+    for p in [&mut late, &mut on_time] {
+        valve(p, Component::ValveEv6, true);
+        valve(p, Component::ValveEv10, true);
+    }
+    let before = run(&mut late, 1.0);
+    assert!(before.is_empty());
+    run(&mut on_time, 2.5);
+    late.handle_timeout(Duration::from_millis(2500));
+    let mut burst = Vec::new();
+    while let Some(f) = late.poll_transmit() {
+        burst.push(f);
+    }
+    let msgs: Vec<Message> = burst
+        .iter()
+        .filter_map(|f| Message::try_from(f).ok())
+        .collect();
+    let ev6: Vec<ValvePosition> = msgs
+        .iter()
+        .filter_map(|m| match m {
+            Message::Measurement {
+                node,
+                reading: Reading::ValvePosition(position),
+                ..
+            } if node.component == Component::ValveEv6 => Some(*position),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(ev6, vec![ValvePosition::Open], "EV6 once, arrived");
+    let mut ids: Vec<_> = burst.iter().map(|f| f.id()).collect();
+    let n = ids.len();
+    ids.sort();
+    ids.dedup();
+    assert_eq!(ids.len(), n, "each frame id once after the stall");
+    for (node, seq) in seq_of(&burst) {
+        assert_eq!(
+            Some(seq),
+            last_seq.get(&node).map(|s| s.wrapping_add(1)),
+            "node {node}: no sequence gap for frames never sent"
+        );
+    }
+    let level = |p: &Plant| p.snapshot(slot0()).unwrap().level_m;
+    assert_eq!(
+        level(&late),
+        level(&on_time),
+        "the physics ran through the stall"
+    );
+}

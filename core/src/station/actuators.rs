@@ -291,6 +291,8 @@ impl Actuators {
         if let Some(a) = self.items.iter_mut().find(|a| a.component == component) {
             a.report = Some(report);
             a.heard_at = Some(now);
+            // A fresh report: judged at once if its allowance is over.
+            a.awaiting_report = false;
             if report.matches(a.want) {
                 a.alarmed = false;
                 a.disagrees_since = None;
