@@ -205,7 +205,6 @@ impl SocketCan {
         sock.set_filters(&kernel)?;
         sock.set_error_filter_accept_all()?;
         sock.set_recv_timestamp(true)?;
-        enlarge_receive_buffer(&sock, &self.ifname);
         // SAFETY: `register` needs the fd valid and the same for the
         // `AsyncFd`'s life. `socketcan::CanSocket` owns its fd (a `socket2::Socket`,
         // closed only on drop) and `as_raw_fd` returns that one; the socket
@@ -349,39 +348,6 @@ impl Transport for SocketCan {
 
     fn stats(&self) -> TransportStats {
         self.stats
-    }
-}
-
-/// The receive buffer asked of the kernel: 1 MiB, about 1300 frames (a
-/// frame's buffer costs ~800 bytes), 1.3 s of a busy 1 Mbit/s bus or
-/// several seconds of a rig's. The default (`rmem_default`, 208 KiB on
-/// Debian: ~0.3 s of four stations' traffic) loses frames when the process
-/// is not scheduled for that long.
-pub const RECEIVE_BUFFER_BYTES: libc::c_int = 1 << 20;
-
-/// Ask for [`RECEIVE_BUFFER_BYTES`]: `SO_RCVBUFFORCE` (past `rmem_max`;
-/// needs `CAP_NET_ADMIN`), else `SO_RCVBUF` (capped at `rmem_max`). A
-/// refusal leaves the default and is logged: the bus works, with less slack.
-fn enlarge_receive_buffer(sock: &socketcan::CanSocket, ifname: &str) {
-    use std::os::fd::AsRawFd;
-    let fd = sock.as_raw_fd();
-    let size = RECEIVE_BUFFER_BYTES;
-    let set = |opt: libc::c_int| {
-        // SAFETY: `fd` is the open socket `sock` owns for this call's
-        // duration; the option value is a `c_int` read by the kernel from a
-        // pointer and length that describe it.
-        unsafe {
-            libc::setsockopt(
-                fd,
-                libc::SOL_SOCKET,
-                opt,
-                (&size as *const libc::c_int).cast(),
-                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-            )
-        }
-    };
-    if set(libc::SO_RCVBUFFORCE) != 0 && set(libc::SO_RCVBUF) != 0 {
-        tracing::debug!(interface = %ifname, error = %io::Error::last_os_error(), "CAN receive buffer left at its default");
     }
 }
 
