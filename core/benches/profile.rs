@@ -22,8 +22,10 @@
 mod profile_truth;
 mod svg;
 
-use profile_truth::{measure, Profiler, Truth};
-use rheo_core::profile_fit::{analyse, Geometry, ProfilePoint, ProfileSetup};
+use profile_truth::{
+    bingham_slot, herschel_bulkley_pipe, measure, power_law_pipe, setup_for, Profiler, Truth,
+};
+use rheo_core::profile_fit::analyse;
 use rheo_core::tube_fit::Model;
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -54,38 +56,17 @@ fn fluids() -> [(&'static str, Truth, Model); 3] {
     [
         (
             "power law, pipe (n 0.55)",
-            Truth {
-                yield_stress_pa: 0.0,
-                k_pa_sn: 0.3,
-                n: 0.55,
-                h_m: 0.0125,
-                c: 2.0,
-                g_pa_m: 1500.0,
-            },
+            power_law_pipe(),
             Model::PowerLaw,
         ),
         (
             "Bingham, slot (τy 24 % of τw)",
-            Truth {
-                yield_stress_pa: 1.2,
-                k_pa_sn: 0.03,
-                n: 1.0,
-                h_m: 0.005,
-                c: 1.0,
-                g_pa_m: 1000.0,
-            },
+            bingham_slot(),
             Model::Bingham,
         ),
         (
             "Herschel–Bulkley, pipe (τy 30 %, n 0.6)",
-            Truth {
-                yield_stress_pa: 3.0,
-                k_pa_sn: 0.5,
-                n: 0.6,
-                h_m: 0.01,
-                c: 2.0,
-                g_pa_m: 2000.0,
-            },
+            herschel_bulkley_pipe(),
             Model::HerschelBulkley,
         ),
     ]
@@ -99,16 +80,7 @@ fn main() {
     let started = Instant::now();
     let mut rows = Vec::new();
     for (fluid, t, law) in fluids() {
-        let geometry = if t.c == 1.0 {
-            Geometry::Slot {
-                width_m: 2.0 * t.h_m,
-            }
-        } else {
-            Geometry::Pipe {
-                diameter_m: 2.0 * t.h_m,
-            }
-        };
-        let setup = ProfileSetup::new(geometry, t.g_pa_m);
+        let setup = setup_for(&t);
         for points in POINTS {
             let (mut en, mut ek, mut ety) = (Vec::new(), Vec::new(), Vec::new());
             let (mut told, mut within, mut stated) = (0, 0, 0);
@@ -121,16 +93,7 @@ fn main() {
                     outlier_every: 16,
                     ..Profiler::default()
                 };
-                let pts: Vec<ProfilePoint> = measure(&t, &p, 1000 + seed)
-                    .into_iter()
-                    .map(
-                        |(position_m, velocity_m_s, velocity_std_m_s)| ProfilePoint {
-                            position_m,
-                            velocity_m_s,
-                            velocity_std_m_s,
-                        },
-                    )
-                    .collect();
+                let pts = measure(&t, &p, 1000 + seed);
                 let t0 = Instant::now();
                 let a = analyse(&pts, &setup);
                 times.push(t0.elapsed().as_secs_f64() * 1e6);

@@ -576,10 +576,7 @@ impl HelicalStation {
             t = t.min(d);
         }
         if !self.valve_alarmed && !self.valve_deadline_spent {
-            t = t.min(
-                self.opening_cmd_since
-                    + crate::config::saturating_duration_s(self.cfg.valve_travel_allowance_s),
-            );
+            t = t.min(self.valve_due());
         }
         match &self.phase {
             Phase::Idle { start_at: Some(s) } => t = t.min(*s),
@@ -720,14 +717,19 @@ impl HelicalStation {
         }
     }
 
+    /// When valve 8's travel allowance for its last command ends.
+    fn valve_due(&self) -> Duration {
+        self.opening_cmd_since
+            + crate::config::saturating_duration_s(self.cfg.valve_travel_allowance_s)
+    }
+
     /// Trip when valve 8 still reports an opening other than its command
     /// once the travel allowance is over. A report from before the
     /// allowance ended (the node or the bus held the next one back) is not
     /// judged: the next report is. A valve never heard from trips at the
     /// allowance's end.
     fn check_valve(&mut self, now: Duration) {
-        let due = self.opening_cmd_since
-            + crate::config::saturating_duration_s(self.cfg.valve_travel_allowance_s);
+        let due = self.valve_due();
         if self.valve_alarmed || now < due {
             return;
         }

@@ -55,7 +55,7 @@
 
 use crate::record::Flag;
 use crate::stats;
-use crate::tube_fit::{self, Candidate, Model, MISFIT_LEVEL, P};
+use crate::tube_fit::{self, Candidate, Model, MISFIT_LEVEL, N_RANGE, P};
 use serde::Serialize;
 
 /// The channel across which the profile was measured.
@@ -277,7 +277,6 @@ const I_YC: usize = 0;
 const I_X0: usize = 1;
 const I_LNK: usize = 2;
 const I_N: usize = 3;
-const N_RANGE: (f64, f64) = (0.05, 3.0);
 const X0_MAX: f64 = 0.95;
 
 /// The law's velocity at distance `s` from the centre (`tw`: wall stress,
@@ -322,22 +321,20 @@ struct Data {
 }
 
 impl Data {
+    /// Weighted residual of point `i` under `th`.
+    fn residual(&self, th: &[f64; P], i: usize) -> f64 {
+        let s = (self.y[i] - th[I_YC]).abs();
+        (self.v[i] - law_velocity(th, s, self.h, self.tw)) * self.w[i]
+    }
+
     fn residuals(&self, th: &[f64; P], r: &mut Vec<f64>) {
         r.clear();
-        for ((&y, &v), &w) in self.y.iter().zip(&self.v).zip(&self.w) {
-            r.push((v - law_velocity(th, (y - th[I_YC]).abs(), self.h, self.tw)) * w);
-        }
+        r.extend((0..self.y.len()).map(|i| self.residual(th, i)));
     }
 
     fn chi2(&self, th: &[f64; P]) -> f64 {
-        self.y
-            .iter()
-            .zip(&self.v)
-            .zip(&self.w)
-            .map(|((&y, &v), &w)| {
-                let r = (v - law_velocity(th, (y - th[I_YC]).abs(), self.h, self.tw)) * w;
-                r * r
-            })
+        (0..self.y.len())
+            .map(|i| self.residual(th, i).powi(2))
             .sum()
     }
 

@@ -402,8 +402,8 @@ fn project(d: &Data, th: &mut [f64; P], yield_free: bool) {
     };
 }
 
-/// The bounds of `n` in a fit.
-const N_RANGE: (f64, f64) = (0.05, 3.0);
+/// The bounds of `n` in a fit (the profile fit's too).
+pub(crate) const N_RANGE: (f64, f64) = (0.05, 3.0);
 /// How far below the lowest wall stress `τy` is kept (at `τy = τ_w` the
 /// step would not flow, and the law has no logarithm).
 const YIELD_CEILING_MARGIN: f64 = 1e-9;

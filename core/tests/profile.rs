@@ -9,54 +9,13 @@
 #[path = "profile_truth/mod.rs"]
 mod profile_truth;
 
-use profile_truth::{measure, Profiler, Truth};
+use profile_truth::{
+    bingham_slot, herschel_bulkley_pipe, measure, newtonian_slot, power_law_pipe, setup_for,
+    Profiler, Truth,
+};
 use rheo_core::profile_fit::{analyse, Geometry, ProfileAnalysis, ProfilePoint, ProfileSetup};
 use rheo_core::record::Flag;
 use rheo_core::tube_fit::Model;
-
-fn newtonian_slot() -> Truth {
-    Truth {
-        yield_stress_pa: 0.0,
-        k_pa_sn: 0.02,
-        n: 1.0,
-        h_m: 0.005,
-        c: 1.0,
-        g_pa_m: 1000.0,
-    }
-}
-
-fn power_law_pipe() -> Truth {
-    Truth {
-        yield_stress_pa: 0.0,
-        k_pa_sn: 0.3,
-        n: 0.55,
-        h_m: 0.0125,
-        c: 2.0,
-        g_pa_m: 1500.0,
-    }
-}
-
-fn bingham_slot() -> Truth {
-    Truth {
-        yield_stress_pa: 1.2,
-        k_pa_sn: 0.03,
-        n: 1.0,
-        h_m: 0.005,
-        c: 1.0,
-        g_pa_m: 1000.0,
-    }
-}
-
-fn herschel_bulkley_pipe() -> Truth {
-    Truth {
-        yield_stress_pa: 3.0,
-        k_pa_sn: 0.5,
-        n: 0.6,
-        h_m: 0.01,
-        c: 2.0,
-        g_pa_m: 2000.0,
-    }
-}
 
 fn scenes() -> [(&'static str, Truth, Model); 4] {
     [
@@ -69,31 +28,6 @@ fn scenes() -> [(&'static str, Truth, Model); 4] {
             Model::HerschelBulkley,
         ),
     ]
-}
-
-fn setup_for(t: &Truth) -> ProfileSetup {
-    let geometry = if t.c == 1.0 {
-        Geometry::Slot {
-            width_m: 2.0 * t.h_m,
-        }
-    } else {
-        Geometry::Pipe {
-            diameter_m: 2.0 * t.h_m,
-        }
-    };
-    ProfileSetup::new(geometry, t.g_pa_m)
-}
-
-fn points(raw: &[profile_truth::Point]) -> Vec<ProfilePoint> {
-    raw.iter()
-        .map(
-            |&(position_m, velocity_m_s, velocity_std_m_s)| ProfilePoint {
-                position_m,
-                velocity_m_s,
-                velocity_std_m_s,
-            },
-        )
-        .collect()
 }
 
 /// Each value the analysis states with a σ, against its truth: `(name,
@@ -146,7 +80,7 @@ fn clean_profiles_give_their_laws() {
             noise_rel: 0.001,
             ..Profiler::default()
         };
-        let a = analyse(&points(&measure(&t, &p, 7)), &setup_for(&t)).unwrap();
+        let a = analyse(&measure(&t, &p, 7), &setup_for(&t)).unwrap();
         assert_eq!(a.model, Some(law), "{name}: {a:#?}");
         assert!(a.flags.is_empty(), "{name}: {:?}", a.flags);
         for (what, z) in z_scores(&a, &t, law, 0.0) {
@@ -181,7 +115,7 @@ fn messy_profiles_cover_their_truth() {
                     report_std,
                     ..Profiler::default()
                 };
-                let a = analyse(&points(&measure(&t, &p, 100 + seed)), &setup_for(&t)).unwrap();
+                let a = analyse(&measure(&t, &p, 100 + seed), &setup_for(&t)).unwrap();
                 runs += 1;
                 assert!(
                     !a.flags.contains(&Flag::ProfileAsymmetric)
@@ -242,7 +176,7 @@ fn a_lopsided_profile_is_flagged_asymmetric() {
             left_scale: 1.06,
             ..Profiler::default()
         };
-        let a = analyse(&points(&measure(&t, &p, seed)), &setup_for(&t)).unwrap();
+        let a = analyse(&measure(&t, &p, seed), &setup_for(&t)).unwrap();
         flagged += usize::from(a.flags.contains(&Flag::ProfileAsymmetric));
         assert!(
             a.asymmetry_z.is_some_and(|z| z > 0.0),
@@ -292,14 +226,14 @@ fn eq_3_8_is_right_for_a_power_law_and_biased_by_a_plug() {
     let t = power_law_pipe();
     let mut setup = setup_for(&t);
     setup.wall_band_fraction = 0.0;
-    let a = analyse(&points(&measure(&t, &p, 1)), &setup).unwrap();
+    let a = analyse(&measure(&t, &p, 1), &setup).unwrap();
     let n38 = a.eq_3_8.flow_behaviour_n.unwrap();
     assert!((n38 - t.n).abs() < 0.02, "eq 3.8 n {n38}");
     let k38 = a.eq_3_8.consistency_k_pa_sn.unwrap();
     assert!((k38 / t.k_pa_sn - 1.0).abs() < 0.05, "eq 3.8 K {k38}");
 
     let t = bingham_slot();
-    let a = analyse(&points(&measure(&t, &p, 1)), &setup_for(&t)).unwrap();
+    let a = analyse(&measure(&t, &p, 1), &setup_for(&t)).unwrap();
     let n38 = a.eq_3_8.flow_behaviour_n.unwrap();
     assert!(
         (n38 - 1.0).abs() > 0.2,

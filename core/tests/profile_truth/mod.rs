@@ -10,6 +10,7 @@
 #![allow(dead_code)]
 
 use device_sim::rng::Rng;
+use rheo_core::profile_fit::{Geometry, ProfilePoint, ProfileSetup};
 
 /// A fluid and channel.
 #[derive(Debug, Clone, Copy)]
@@ -83,6 +84,68 @@ impl Truth {
     }
 }
 
+/// A Newtonian fluid in a 10 mm slot.
+pub fn newtonian_slot() -> Truth {
+    Truth {
+        yield_stress_pa: 0.0,
+        k_pa_sn: 0.02,
+        n: 1.0,
+        h_m: 0.005,
+        c: 1.0,
+        g_pa_m: 1000.0,
+    }
+}
+
+/// A power-law fluid (n 0.55) in a 25 mm pipe.
+pub fn power_law_pipe() -> Truth {
+    Truth {
+        yield_stress_pa: 0.0,
+        k_pa_sn: 0.3,
+        n: 0.55,
+        h_m: 0.0125,
+        c: 2.0,
+        g_pa_m: 1500.0,
+    }
+}
+
+/// A Bingham fluid in a 10 mm slot, its yield stress 24 % of the wall's.
+pub fn bingham_slot() -> Truth {
+    Truth {
+        yield_stress_pa: 1.2,
+        k_pa_sn: 0.03,
+        n: 1.0,
+        h_m: 0.005,
+        c: 1.0,
+        g_pa_m: 1000.0,
+    }
+}
+
+/// A Herschel–Bulkley fluid (τy 30 % of τw, n 0.6) in a 20 mm pipe.
+pub fn herschel_bulkley_pipe() -> Truth {
+    Truth {
+        yield_stress_pa: 3.0,
+        k_pa_sn: 0.5,
+        n: 0.6,
+        h_m: 0.01,
+        c: 2.0,
+        g_pa_m: 2000.0,
+    }
+}
+
+/// The analysis' setup for `t`'s channel and gradient, with its defaults.
+pub fn setup_for(t: &Truth) -> ProfileSetup {
+    let geometry = if t.c == 1.0 {
+        Geometry::Slot {
+            width_m: 2.0 * t.h_m,
+        }
+    } else {
+        Geometry::Pipe {
+            diameter_m: 2.0 * t.h_m,
+        }
+    };
+    ProfileSetup::new(geometry, t.g_pa_m)
+}
+
 /// What the profiler does to the truth.
 #[derive(Debug, Clone, Copy)]
 pub struct Profiler {
@@ -119,11 +182,8 @@ impl Default for Profiler {
     }
 }
 
-/// One measured point: position, velocity, σ.
-pub type Point = (f64, f64, Option<f64>);
-
 /// The measured profile of `truth` by `p`, with noise from `seed`.
-pub fn measure(truth: &Truth, p: &Profiler, seed: u64) -> Vec<Point> {
+pub fn measure(truth: &Truth, p: &Profiler, seed: u64) -> Vec<ProfilePoint> {
     let mut rng = Rng::new(seed);
     let h = truth.h_m;
     let v0 = truth.velocity(0.0);
@@ -143,7 +203,11 @@ pub fn measure(truth: &Truth, p: &Profiler, seed: u64) -> Vec<Point> {
             if p.outlier_every > 0 && i % p.outlier_every == p.outlier_every / 2 {
                 v *= 0.3;
             }
-            (y + p.centre_m, v, p.report_std.then_some(sigma))
+            ProfilePoint {
+                position_m: y + p.centre_m,
+                velocity_m_s: v,
+                velocity_std_m_s: p.report_std.then_some(sigma),
+            }
         })
         .collect()
 }
