@@ -32,6 +32,7 @@
 
 pub mod calibration;
 pub mod config;
+pub mod couette;
 pub mod duct;
 pub(crate) mod duct_grid;
 pub mod duct_hb;
