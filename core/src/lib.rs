@@ -42,6 +42,7 @@ pub mod export;
 pub mod harness;
 pub mod helical;
 pub mod helical_fit;
+pub(crate) mod levmar;
 pub mod multi;
 pub mod profile_fit;
 pub mod record;

@@ -53,6 +53,7 @@
 //!   `K` it gives (eq 3.7), as the report proposes; exact for a power law,
 //!   biased by a yield stress, noise and the wall band.
 
+use crate::levmar::{self, quad, LeastSquares};
 use crate::record::Flag;
 use crate::stats;
 use crate::tube_fit::{self, Candidate, Model, MISFIT_LEVEL, N_RANGE, P};
@@ -321,53 +322,25 @@ struct Data {
 }
 
 impl Data {
+    fn residuals(&self, th: &[f64; P], r: &mut Vec<f64>) {
+        r.clear();
+        r.extend((0..self.y.len()).map(|i| self.residual(th, i)));
+    }
+}
+
+impl LeastSquares for Data {
+    fn points(&self) -> usize {
+        self.y.len()
+    }
+
     /// Weighted residual of point `i` under `th`.
     fn residual(&self, th: &[f64; P], i: usize) -> f64 {
         let s = (self.y[i] - th[I_YC]).abs();
         (self.v[i] - law_velocity(th, s, self.h, self.tw)) * self.w[i]
     }
 
-    fn residuals(&self, th: &[f64; P], r: &mut Vec<f64>) {
-        r.clear();
-        r.extend((0..self.y.len()).map(|i| self.residual(th, i)));
-    }
-
-    fn chi2(&self, th: &[f64; P]) -> f64 {
-        (0..self.y.len())
-            .map(|i| self.residual(th, i).powi(2))
-            .sum()
-    }
-
-    /// Steps of the central differences, per parameter.
     fn steps(&self, th: &[f64; P]) -> [f64; P] {
         [1e-7 * self.h, 1e-7, 1e-7, 1e-7 * th[I_N].max(0.1)]
-    }
-
-    /// `JᵀJ` and `Jᵀr` over the free parameters (compact order), `J` the
-    /// weighted model's derivatives.
-    fn normal_equations(&self, th: &[f64; P], idx: &[usize]) -> ([[f64; P]; P], [f64; P]) {
-        let hstep = self.steps(th);
-        let mut a = [[0.0; P]; P];
-        let mut g = [0.0; P];
-        for ((&y, &v), &w) in self.y.iter().zip(&self.v).zip(&self.w) {
-            let at = |t: &[f64; P]| law_velocity(t, (y - t[I_YC]).abs(), self.h, self.tw);
-            let f = at(th);
-            let mut row = [0.0; P];
-            for (p, &j) in idx.iter().enumerate() {
-                let (mut hi, mut lo) = (*th, *th);
-                hi[j] += hstep[j];
-                lo[j] -= hstep[j];
-                row[p] = w * (at(&hi) - at(&lo)) / (2.0 * hstep[j]);
-            }
-            let r = (v - f) * w;
-            for p in 0..idx.len() {
-                g[p] += row[p] * r;
-                for q in 0..idx.len() {
-                    a[p][q] += row[p] * row[q];
-                }
-            }
-        }
-        (a, g)
     }
 
     fn project(&self, th: &mut [f64; P], free: &[bool; P]) {
@@ -414,58 +387,13 @@ fn free_of(model: Model) -> [bool; P] {
 /// Levenberg–Marquardt from `start` for `model`.
 fn fit_law(d: &Data, model: Model, start: [f64; P]) -> Option<LawFit> {
     let free = free_of(model);
-    let idx: Vec<usize> = (0..P).filter(|&j| free[j]).collect();
-    let np = idx.len();
-    let m = d.y.len();
-    if m <= np {
-        return None;
-    }
-    let mut th = start;
-    d.project(&mut th, &free);
-    let mut c = d.chi2(&th);
-    if !c.is_finite() {
-        return None;
-    }
-    let mut lambda = 1e-3;
-    for _ in 0..200 {
-        let (a, g) = d.normal_equations(&th, &idx);
-        let mut accepted = None;
-        for _ in 0..40 {
-            let mut damped = a;
-            for p in 0..np {
-                damped[p][p] += lambda * a[p][p].max(1e-300);
-            }
-            let Some(step) = tube_fit::solve_spd(damped, g, np) else {
-                lambda *= 4.0;
-                continue;
-            };
-            let mut next = th;
-            for (p, &j) in idx.iter().enumerate() {
-                next[j] += step[p];
-            }
-            d.project(&mut next, &free);
-            let cn = d.chi2(&next);
-            if cn.is_finite() && cn < c {
-                accepted = Some((next, cn));
-                lambda = (lambda / 3.0).max(1e-12);
-                break;
-            }
-            lambda *= 4.0;
-        }
-        let Some((next, cn)) = accepted else { break };
-        let gain = c - cn;
-        th = next;
-        c = cn;
-        if gain <= 1e-12 * c + 1e-300 {
-            break;
-        }
-    }
+    let (th, chi2) = levmar::minimise(d, start, &free)?;
     Some(LawFit {
         model,
         th,
         free,
-        chi2: c,
-        dof: m - np,
+        chi2,
+        dof: d.y.len() - levmar::free_index(&free).len(),
     })
 }
 
@@ -554,19 +482,6 @@ fn runs_p_value(signs_in_order: &[bool]) -> f64 {
     } else {
         0.5 * stats::chi2_p_value(z * z, 1)
     }
-}
-
-/// `gᵀ C g` over the free parameters (compact order of `cov`).
-fn quad(cov: &[[f64; P]; P], idx: &[usize], g: &[f64; P]) -> f64 {
-    let mut v = 0.0;
-    for (p, &jp) in idx.iter().enumerate() {
-        for (q, &jq) in idx.iter().enumerate() {
-            if g[jp] != 0.0 && g[jq] != 0.0 {
-                v += g[jp] * cov[p][q] * g[jq];
-            }
-        }
-    }
-    v
 }
 
 fn finite_std(var: f64) -> Option<f64> {
@@ -776,7 +691,7 @@ pub fn analyse(
     } else {
         s2
     };
-    let idx: Vec<usize> = (0..P).filter(|&j| chosen.free[j]).collect();
+    let idx = levmar::free_index(&chosen.free);
     let (normal, _) = d.normal_equations(&chosen.th, &idx);
     let mut cov = tube_fit::invert_normal(&normal, idx.len());
     for row in cov.iter_mut() {
@@ -804,7 +719,7 @@ pub fn analyse(
         .iter()
         .find(|f| f.model == nesting)
         .and_then(|f| {
-            let fidx: Vec<usize> = (0..P).filter(|&j| f.free[j]).collect();
+            let fidx = levmar::free_index(&f.free);
             let (a, _) = d.normal_equations(&f.th, &fidx);
             let fc = tube_fit::invert_normal(&a, fidx.len());
             let p = fidx.iter().position(|&j| j == I_N)?;
