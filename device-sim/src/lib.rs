@@ -9,6 +9,7 @@
 //! that puts it on SocketCAN. It must not depend on the daemon: the plant
 //! knows only the wire protocol, as a real rig does.
 
+pub mod concentric;
 pub mod duct;
 pub mod duct_hb;
 pub mod duct_seed;
