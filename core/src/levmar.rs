@@ -20,6 +20,11 @@ pub(crate) trait LeastSquares {
     /// fixed value).
     fn project(&self, th: &mut [f64; P], free: &[bool; P]);
 
+    /// Stop when an accepted step lowers χ² by less than this fraction.
+    fn tolerance(&self) -> f64 {
+        1e-12
+    }
+
     /// Σ residual².
     fn chi2(&self, th: &[f64; P]) -> f64 {
         (0..self.points())
@@ -82,19 +87,10 @@ pub(crate) fn minimise<D: LeastSquares>(
         let (a, g) = d.normal_equations(&th, &idx);
         let mut accepted = None;
         for _ in 0..40 {
-            let mut damped = a;
-            for p in 0..np {
-                damped[p][p] += lambda * a[p][p].max(1e-300);
-            }
-            let Some(step) = tube_fit::solve_spd(damped, g, np) else {
+            let Some(next) = bounded_step(d, &th, &a, &g, &idx, lambda, free) else {
                 lambda *= 4.0;
                 continue;
             };
-            let mut next = th;
-            for (p, &j) in idx.iter().enumerate() {
-                next[j] += step[p];
-            }
-            d.project(&mut next, free);
             let cn = d.chi2(&next);
             if cn.is_finite() && cn < c {
                 accepted = Some((next, cn));
@@ -107,11 +103,64 @@ pub(crate) fn minimise<D: LeastSquares>(
         let gain = c - cn;
         th = next;
         c = cn;
-        if gain <= 1e-12 * c + 1e-300 {
+        if gain <= d.tolerance() * c + 1e-300 {
             break;
         }
     }
     Some((th, c))
+}
+
+/// The damped step from `th`, projected into the bounds. A parameter the
+/// step would push through its bound is held there and the step solved
+/// again over the others: projecting the full step instead lets the held
+/// parameter's pull bend the rest, and the fit crawls along the bound.
+fn bounded_step<D: LeastSquares>(
+    d: &D,
+    th: &[f64; P],
+    a: &[[f64; P]; P],
+    g: &[f64; P],
+    idx: &[usize],
+    lambda: f64,
+    free: &[bool; P],
+) -> Option<[f64; P]> {
+    let solve_over = |keep: &[usize]| -> Option<[f64; P]> {
+        // `keep` holds positions in `idx` (the compact order of `a`, `g`).
+        let k = keep.len();
+        let mut sub = [[0.0; P]; P];
+        let mut rhs = [0.0; P];
+        for (p, &ip) in keep.iter().enumerate() {
+            rhs[p] = g[ip];
+            for (q, &iq) in keep.iter().enumerate() {
+                sub[p][q] = a[ip][iq];
+            }
+            sub[p][p] += lambda * a[ip][ip].max(1e-300);
+        }
+        let step = tube_fit::solve_spd(sub, rhs, k)?;
+        let mut next = *th;
+        for (p, &ip) in keep.iter().enumerate() {
+            next[idx[ip]] += step[p];
+        }
+        Some(next)
+    };
+    let all: Vec<usize> = (0..idx.len()).collect();
+    let raw = solve_over(&all)?;
+    let mut projected = raw;
+    d.project(&mut projected, free);
+    let held: Vec<usize> = all
+        .iter()
+        .copied()
+        .filter(|&p| projected[idx[p]] != raw[idx[p]] && projected[idx[p]] == th[idx[p]])
+        .collect();
+    if held.is_empty() {
+        return Some(projected);
+    }
+    let keep: Vec<usize> = all.into_iter().filter(|p| !held.contains(p)).collect();
+    if keep.is_empty() {
+        return Some(projected);
+    }
+    let mut next = solve_over(&keep)?;
+    d.project(&mut next, free);
+    Some(next)
 }
 
 /// `gᵀ C g` over the free parameters (compact order of `cov`); a zero
