@@ -27,22 +27,22 @@
 //!   dr]` (by parts, no nested integral).
 //! - **Coupling: the approximation.** For a Newtonian fluid the rotation
 //!   and the axial flow superpose exactly (eq 2.8). For a non-Newtonian one
-//!   they do not: the viscosity is set by the total rate `γ̇ = √(γ̇_rφ² +
-//!   γ̇_rz²)`, so an axial flow thins the mud the torque sees, and a rotation
-//!   the mud the gauges see. The station treats the two flows as
-//!   independent (each relation above with the other flow absent), and
-//!   measures each where the other is weak: the speed sweep at the valve's
-//!   lowest setting, the flow sweep at the lowest speed. The error is
-//!   second order in the ratio `β` of the weaker flow's wall rate to the
-//!   stronger's: locally `δη/η ≈ (d ln η/d ln γ̇) β²/2`, and `|d ln η/d ln
-//!   γ̇| ≤ 1` for any shear-thinning law with a yield stress (it is `n − 1`
-//!   for a power law). [`coupling_ratio`] gives `β`; the fit adds `β²/2` of
-//!   each point's value to its uncertainty and drops a point with `β >`
-//!   [`MAX_COUPLING_RATIO`], where the expansion stops holding (and, with a
-//!   yield stress, where the weaker flow unplugs mud the stronger one left
-//!   at rest). The simulator solves the coupled flow instead
-//!   (`rheo-device-sim`'s `concentric` module), so the tests measure this
-//!   approximation rather than assume it.
+//!   they do not: the viscosity is set by the total stress `τ = √(τ_rφ² +
+//!   τ_rz²)`, so an axial flow thins the mud the torque sees, and a
+//!   rotation the mud the gauges see; with a yield stress, the one unplugs
+//!   mud the other left at rest. The station treats the two flows as
+//!   independent (each relation above with the other flow absent). Its
+//!   default sweeps make that exact: the speed sweep with the control
+//!   valve shut (the sample trapped in the gap), the flow sweep with the
+//!   motor stopped. Where a point was taken with both flows on (a helical
+//!   point), [`coupling_bound`] bounds the error to second order in the
+//!   ratio of the two wall stresses; the fit drops a point whose bound is
+//!   above [`MAX_COUPLING_BOUND`] and adds the largest bound of the points
+//!   it used to the viscosity's uncertainty, as a systematic (it does not
+//!   average down: every point is biased the same way). The simulator
+//!   solves the coupled flow instead (`rheo-device-sim`'s `concentric`
+//!   module), so the tests measure this approximation rather than assume
+//!   it.
 //! - **What it leaves out.** Centrifugal pressure (the report's `v_φ²/r ≈
 //!   0`), Taylor vortices (the fit drops points above the critical Taylor
 //!   number, [`taylor_number`]), the end faces' torque (the station's
@@ -133,10 +133,9 @@ impl Law {
     }
 }
 
-/// The largest ratio of the weaker flow's wall rate to the stronger's at
-/// which a point is used (see the module docs): at 0.3 the second-order
-/// error bound is 4.5 %, and the fourth-order term is below 0.5 %.
-pub const MAX_COUPLING_RATIO: f64 = 0.3;
+/// The largest [`coupling_bound`] at which a point is used: beyond a few
+/// per cent the second-order expansion it comes from stops holding.
+pub const MAX_COUPLING_BOUND: f64 = 0.03;
 
 /// Eq 2.9 turned round: the viscosity of a Newtonian fluid from the torque
 /// at an angular speed, `μ = T (R2² − R1²) / (4π L R1² R2² ω1)`, Pa·s.
@@ -301,6 +300,50 @@ pub struct AxialSolution {
     pub flow_m3_s: f64,
     /// Wall shear rates (inner, outer), 1/s.
     pub wall_rates_1_s: (f64, f64),
+    /// Wall shear stresses (inner, outer), Pa.
+    pub wall_stresses_pa: (f64, f64),
+}
+
+/// The root of an increasing `f` on `[lo, hi]` by the Illinois variant of
+/// regula falsi (superlinear, bracketed: it cannot leave the interval),
+/// to within `tol` in the argument.
+fn illinois(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64, tol: f64) -> f64 {
+    let (mut flo, mut fhi) = (f(lo), f(hi));
+    if flo >= 0.0 {
+        return lo;
+    }
+    if fhi <= 0.0 {
+        return hi;
+    }
+    let mut side = 0;
+    for _ in 0..100 {
+        let x = (lo * fhi - hi * flo) / (fhi - flo);
+        let x = if x.is_finite() && x > lo && x < hi {
+            x
+        } else {
+            0.5 * (lo + hi)
+        };
+        let fx = f(x);
+        if fx < 0.0 {
+            lo = x;
+            flo = fx;
+            if side == -1 {
+                fhi *= 0.5;
+            }
+            side = -1;
+        } else {
+            hi = x;
+            fhi = fx;
+            if side == 1 {
+                flo *= 0.5;
+            }
+            side = 1;
+        }
+        if hi - lo < tol || fx == 0.0 {
+            return x;
+        }
+    }
+    0.5 * (lo + hi)
 }
 
 /// The annular Poiseuille solution, `None` when `G` is not positive or the
@@ -324,19 +367,7 @@ pub fn axial_solution(a: &Annulus, law: &Law, gradient_pa_m: f64) -> Option<Axia
         let from_outer = axial_band_integral(law, gradient_pa_m, lambda, eo, r2, 0);
         from_inner - from_outer
     };
-    let (mut lo, mut hi) = (r1, r2);
-    for _ in 0..100 {
-        let mid = 0.5 * (lo + hi);
-        if imbalance(mid) < 0.0 {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-        if hi - lo < 1e-14 * r2 {
-            break;
-        }
-    }
-    let lambda = 0.5 * (lo + hi);
+    let lambda = illinois(imbalance, r1, r2, 1e-13 * r2);
     let (ei, eo) = edges(lambda);
     let outer = axial_band_integral(law, gradient_pa_m, lambda, eo, r2, 2);
     let inner = axial_band_integral(law, gradient_pa_m, lambda, ei, r1, 2);
@@ -345,11 +376,12 @@ pub fn axial_solution(a: &Annulus, law: &Law, gradient_pa_m: f64) -> Option<Axia
     if flow <= 0.0 {
         return None;
     }
-    let wall = |r: f64| law.rate_1_s(axial_stress_pa(gradient_pa_m, lambda, r).abs());
+    let stress = |r: f64| axial_stress_pa(gradient_pa_m, lambda, r).abs();
     Some(AxialSolution {
         lambda_m: lambda,
         flow_m3_s: flow,
-        wall_rates_1_s: (wall(r1), wall(r2)),
+        wall_rates_1_s: (law.rate_1_s(stress(r1)), law.rate_1_s(stress(r2))),
+        wall_stresses_pa: (stress(r1), stress(r2)),
     })
 }
 
@@ -390,20 +422,26 @@ pub fn axial_gradient_pa_m(a: &Annulus, law: &Law, flow_m3_s: f64) -> Option<f64
     Some((lo * hi).sqrt())
 }
 
-/// The ratio `β` of the weaker flow's rate to the stronger's at the inner
-/// wall, each taken from its own decoupled relation: the measure of how
-/// far the decoupled approximation is from the coupled flow (module docs).
-/// `f64::INFINITY` when the stronger flow is at rest.
-pub fn coupling_ratio(rotational_rate_1_s: f64, axial_rate_1_s: f64) -> f64 {
-    let (weak, strong) = if rotational_rate_1_s >= axial_rate_1_s {
-        (axial_rate_1_s, rotational_rate_1_s)
-    } else {
-        (rotational_rate_1_s, axial_rate_1_s)
-    };
-    if strong <= 0.0 {
+/// The decoupled relations' relative error bound at a point where the
+/// stronger flow puts `strong_pa` on the inner wall and the weaker one
+/// `weak_pa` (module docs): with `s = weak/strong`, the stronger flow's
+/// rate at its stress is `γ̇(τ√(1+s²))/√(1+s²)`, off its decoupled value
+/// by `(s²/2)·|d ln γ̇/d ln τ − 1|` to second order; `d ln γ̇/d ln τ =
+/// τ/(n(τ − τy))`, so the bound grows without limit as the wall stress
+/// comes down to the yield stress (the weaker flow then unplugs mud the
+/// stronger one left at rest). Infinite when the stronger flow's wall is
+/// not yielded.
+pub fn coupling_bound(law: &Law, strong_pa: f64, weak_pa: f64) -> f64 {
+    if weak_pa <= 0.0 {
+        return 0.0;
+    }
+    let excess = strong_pa - law.yield_stress_pa;
+    if strong_pa <= 0.0 || excess <= 0.0 {
         return f64::INFINITY;
     }
-    weak.max(0.0) / strong
+    let s = weak_pa / strong_pa;
+    let slope = strong_pa / (law.flow_behaviour_n * excess);
+    0.5 * s * s * (slope - 1.0).abs()
 }
 
 /// The Taylor number `Ta = Re² (R2 − R1)/R1` of the rotation, with `Re =
@@ -460,17 +498,13 @@ fn gauss_legendre_20() -> &'static ([f64; 20], [f64; 20]) {
     })
 }
 
-/// `∫₀¹ f` by 20-point Gauss–Legendre on two panels.
+/// `∫₀¹ f` by 20-point Gauss–Legendre (the integrands here are smooth
+/// once their onset is taken out by the `s²` substitution: one panel
+/// holds the tests' closed forms to 1e-10).
 fn gauss_legendre_01(f: impl Fn(f64) -> f64) -> f64 {
     let (x, w) = gauss_legendre_20();
-    let mut sum = 0.0;
-    for panel in 0..2 {
-        let mid = 0.25 + 0.5 * panel as f64;
-        for (xi, wi) in x.iter().zip(w) {
-            sum += wi * f(mid + 0.25 * xi);
-        }
-    }
-    sum * 0.25
+    let sum: f64 = x.iter().zip(w).map(|(xi, wi)| wi * f(0.5 + 0.5 * xi)).sum();
+    sum * 0.5
 }
 
 #[cfg(test)]

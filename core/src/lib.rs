@@ -33,6 +33,7 @@
 pub mod calibration;
 pub mod config;
 pub mod couette;
+pub mod couette_fit;
 pub mod duct;
 pub(crate) mod duct_grid;
 pub mod duct_hb;

@@ -124,6 +124,18 @@ pub enum Flag {
     /// flow's profile, not a developed one): the fit's values describe no
     /// developed flow.
     ProfileNotDeveloped,
+    /// A concentric-cylinder torque point's Taylor number was above 80 %
+    /// of the critical one: vortices add torque no laminar law has, so the
+    /// point was not fitted.
+    TaylorVortices,
+    /// The concentric station's two flow curves (from the torque, eq 2.9,
+    /// and from the axial flux, eq 2.10) disagree beyond their
+    /// uncertainties: wall slip, a mud settling between the sweeps, or gas
+    /// in the flow meter. No combined value and no viscosity are given.
+    MethodsDisagree,
+    /// Only one of the concentric station's two methods gave a flow curve:
+    /// its value is given, unchecked by the other.
+    MethodsUnchecked,
 }
 
 /// One pressure step of the fill.
