@@ -184,88 +184,40 @@ fn main() {
 /// Four panels against the number of points (log): p95 |Δn|, p95 |ΔK| (%),
 /// p95 |Δτy| (% of τw) and the median time per analysis; a line per fluid.
 fn chart(rows: &[Row]) -> String {
-    let (pw, ph, m) = (330.0, 300.0, 58.0);
     type Pick = fn(&Row) -> f64;
-    let panels: [(&str, Pick); 4] = [
+    let picks: [(&str, Pick); 4] = [
         ("n: p95 |error|", |r| r.n_p95),
         ("K: p95 |error| (%)", |r| r.k_p95_pct),
         ("τy: p95 |error| (% of τw)", |r| r.ty_p95_pct),
         ("median time per analysis (µs)", |r| r.time_us),
     ];
-    let colours = ["#1b9e77", "#d95f02", "#7570b3"];
-    let fluids: Vec<&str> = {
-        let mut f: Vec<&str> = rows.iter().map(|r| r.fluid).collect();
-        f.dedup();
-        f
-    };
-    let (w, h) = (panels.len() as f64 * pw, ph + 80.0);
-    let mut s = String::new();
-    svg::page(
-        &mut s,
-        w,
-        h,
-        11.0,
-        "Velocity-profile fit: accuracy and time against the number of profile points",
-    );
-    for (k, f) in fluids.iter().enumerate() {
-        let lx = 20.0 + 300.0 * k as f64;
-        let _ = writeln!(
-            s,
-            r#"<rect x="{lx}" y="36" width="12" height="4" fill="{}"/><text x="{}" y="42">{f}</text>"#,
-            colours[k % 3],
-            lx + 16.0
-        );
-    }
-    let _ = writeln!(
-        s,
-        r##"<text x="20" y="60" fill="#555">1 % noise (σ known), wall bands biased, origin 0.3 mm off centre, every 16th point an outlier; runs that told the law</text>"##
-    );
-    let (x0, x1) = (POINTS[0] as f64, POINTS[POINTS.len() - 1] as f64);
-    for (pi, (panel, pick)) in panels.iter().enumerate() {
-        let ox = pi as f64 * pw;
-        let oy = 70.0;
-        let vals: Vec<f64> = rows
-            .iter()
-            .map(pick)
-            .filter(|v| v.is_finite() && *v > 0.0)
-            .collect();
-        let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = vals.iter().copied().fold(0.0, f64::max);
-        let (e0, e1) = svg::decades(lo, hi);
-        let x =
-            |p: f64| ox + m + (p.log10() - x0.log10()) / (x1.log10() - x0.log10()) * (pw - 1.5 * m);
-        let y = |v: f64| oy + ph - m - (v.log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m);
-        svg::log_panel(&mut s, panel, ox, oy, pw, m, (e0, e1), y);
-        for p in POINTS {
-            let px = x(p as f64);
-            let _ = writeln!(
-                s,
-                r##"<line x1="{px:.1}" y1="{}" x2="{px:.1}" y2="{}" stroke="#eee"/><text x="{px:.1}" y="{}" text-anchor="middle">{p}</text>"##,
-                oy + 0.6 * m,
-                oy + ph - m,
-                oy + ph - m + 14.0
-            );
-        }
-        let _ = writeln!(
-            s,
-            r#"<text x="{}" y="{}" text-anchor="middle">points in the profile</text>"#,
-            ox + pw / 2.0,
-            oy + ph - m + 30.0
-        );
-        for (k, f) in fluids.iter().enumerate() {
-            let line: Vec<String> = rows
+    let mut fluids: Vec<&str> = rows.iter().map(|r| r.fluid).collect();
+    fluids.dedup();
+    let panels: Vec<svg::LogLogPanel> = picks
+        .iter()
+        .map(|(title, pick)| svg::LogLogPanel {
+            title,
+            lines: fluids
                 .iter()
-                .filter(|r| r.fluid == *f && pick(r).is_finite() && pick(r) > 0.0)
-                .map(|r| format!("{:.1},{:.1}", x(r.points as f64), y(pick(r))))
-                .collect();
-            let _ = writeln!(
-                s,
-                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
-                line.join(" "),
-                colours[k % 3]
-            );
-        }
-    }
-    s.push_str("</svg>\n");
-    s
+                .enumerate()
+                .map(|(k, f)| {
+                    let pts = rows
+                        .iter()
+                        .filter(|r| r.fluid == *f)
+                        .map(|r| (r.points as f64, pick(r)))
+                        .collect();
+                    (k, pts)
+                })
+                .collect(),
+        })
+        .collect();
+    let ticks: Vec<f64> = POINTS.iter().map(|&p| p as f64).collect();
+    svg::log_log_chart(
+        "Velocity-profile fit: accuracy and time against the number of profile points",
+        &fluids,
+        "1 % noise (σ known), wall bands biased, origin 0.3 mm off centre, every 16th point an outlier; runs that told the law",
+        "points in the profile",
+        &ticks,
+        &panels,
+    )
 }

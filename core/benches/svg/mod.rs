@@ -60,3 +60,91 @@ pub fn log_panel(
         );
     }
 }
+
+/// One panel of [`log_log_chart`]: its title and a line per series (the
+/// series' index into the legend, its points), both axes logarithmic.
+pub struct LogLogPanel<'a> {
+    /// Above the panel.
+    pub title: &'a str,
+    /// `(legend index, [(x, y)])`; points that are not positive and finite
+    /// are left out.
+    pub lines: Vec<(usize, Vec<(f64, f64)>)>,
+}
+
+/// A row of log–log panels sharing an x axis with ticks at `x_ticks`,
+/// a legend of `series` in three colours, and a grey note under it.
+pub fn log_log_chart(
+    title: &str,
+    series: &[&str],
+    note: &str,
+    x_label: &str,
+    x_ticks: &[f64],
+    panels: &[LogLogPanel],
+) -> String {
+    let (pw, ph, m) = (330.0, 300.0, 58.0);
+    let colours = ["#1b9e77", "#d95f02", "#7570b3", "#e7298a"];
+    let (w, h) = (panels.len() as f64 * pw, ph + 80.0);
+    let mut s = String::new();
+    page(&mut s, w, h, 11.0, title);
+    for (k, f) in series.iter().enumerate() {
+        let lx = 20.0 + 300.0 * k as f64;
+        let _ = writeln!(
+            s,
+            r#"<rect x="{lx}" y="36" width="12" height="4" fill="{}"/><text x="{}" y="42">{f}</text>"#,
+            colours[k % colours.len()],
+            lx + 16.0
+        );
+    }
+    let _ = writeln!(s, r##"<text x="20" y="60" fill="#555">{note}</text>"##);
+    let x0 = x_ticks.iter().copied().fold(f64::INFINITY, f64::min);
+    let x1 = x_ticks.iter().copied().fold(0.0, f64::max);
+    let usable = |v: &f64| v.is_finite() && *v > 0.0;
+    for (pi, panel) in panels.iter().enumerate() {
+        let ox = pi as f64 * pw;
+        let oy = 70.0;
+        let vals: Vec<f64> = panel
+            .lines
+            .iter()
+            .flat_map(|(_, pts)| pts.iter().map(|p| p.1))
+            .filter(usable)
+            .collect();
+        let lo = vals.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = vals.iter().copied().fold(0.0, f64::max);
+        let (e0, e1) = decades(lo, hi);
+        let x =
+            |p: f64| ox + m + (p.log10() - x0.log10()) / (x1.log10() - x0.log10()) * (pw - 1.5 * m);
+        let y = |v: f64| oy + ph - m - (v.log10().clamp(e0, e1) - e0) / (e1 - e0) * (ph - 1.6 * m);
+        log_panel(&mut s, panel.title, ox, oy, pw, m, (e0, e1), y);
+        for &p in x_ticks {
+            let px = x(p);
+            let _ = writeln!(
+                s,
+                r##"<line x1="{px:.1}" y1="{}" x2="{px:.1}" y2="{}" stroke="#eee"/><text x="{px:.1}" y="{}" text-anchor="middle">{p}</text>"##,
+                oy + 0.6 * m,
+                oy + ph - m,
+                oy + ph - m + 14.0
+            );
+        }
+        let _ = writeln!(
+            s,
+            r#"<text x="{}" y="{}" text-anchor="middle">{x_label}</text>"#,
+            ox + pw / 2.0,
+            oy + ph - m + 30.0
+        );
+        for (k, pts) in &panel.lines {
+            let line: Vec<String> = pts
+                .iter()
+                .filter(|p| usable(&p.0) && usable(&p.1))
+                .map(|&(px, py)| format!("{:.1},{:.1}", x(px), y(py)))
+                .collect();
+            let _ = writeln!(
+                s,
+                r#"<polyline points="{}" fill="none" stroke="{}" stroke-width="2"/>"#,
+                line.join(" "),
+                colours[k % colours.len()]
+            );
+        }
+    }
+    s.push_str("</svg>\n");
+    s
+}
