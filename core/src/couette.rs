@@ -21,7 +21,7 @@
 //!   what it costs (a test measures it).
 //! - **Annular Poiseuille, exact.** With `G = −dp/dz`, `τ_rz(r) = (G/2)(λ²/r
 //!   − r)`: zero at `r = λ`, where the velocity peaks (or, with a yield
-//!   stress, around which a plug rides). `λ` is found by bisection so the
+//!   stress, around which a plug rides). `λ` is found by regula falsi so the
 //!   velocity climbed from the inner wall equals the one climbed from the
 //!   outer wall; the flux is `Q = π [∫_{λ+}^{R2} r² γ̇ dr − ∫_{R1}^{λ−} r² γ̇
 //!   dr]` (by parts, no nested integral).
@@ -35,17 +35,21 @@
 //!   default sweeps make that exact: the speed sweep with the control
 //!   valve shut (the sample trapped in the gap), the flow sweep with the
 //!   motor stopped. Where a point was taken with both flows on (a helical
-//!   point), [`coupling_bound`] bounds the error to second order in the
-//!   ratio of the two wall stresses; the fit drops a point whose bound is
-//!   above [`MAX_COUPLING_BOUND`] and adds the largest bound of the points
-//!   it used to the viscosity's uncertainty, as a systematic (it does not
-//!   average down: every point is biased the same way). The simulator
+//!   point), [`coupled_speed_error`] and [`coupled_flow_error`] estimate the
+//!   decoupled relation's error to first order, across the whole gap (the
+//!   rotation's stress falls as `r⁻²`, and the error grows without limit
+//!   where the total stress comes down to the yield stress, so no single
+//!   wall tells it); [`COUPLING_SAFETY`] times that is the point's bound.
+//!   The fit drops a point whose bound is above [`MAX_COUPLING_BOUND`] and
+//!   adds the largest bound of the points it used to the viscosity's
+//!   uncertainty at its full size, as a systematic (it does not average
+//!   down over the points: every point is biased the same way). The simulator
 //!   solves the coupled flow instead (`rheo-device-sim`'s `concentric`
 //!   module), so the tests measure this approximation rather than assume
 //!   it.
 //! - **What it leaves out.** Centrifugal pressure (the report's `v_φ²/r ≈
-//!   0`), Taylor vortices (the fit drops points above the critical Taylor
-//!   number, [`taylor_number`]), the end faces' torque (the station's
+//!   0`), Taylor vortices (the fit drops points above 80 % of the critical
+//!   Taylor number, [`taylor_number`]), the end faces' torque (the station's
 //!   effective length comes from an oil calibration), wall slip (flagged by
 //!   the two fits' disagreement, not modelled).
 
@@ -133,8 +137,9 @@ impl Law {
     }
 }
 
-/// The largest [`coupling_bound`] at which a point is used: beyond a few
-/// per cent the second-order expansion it comes from stops holding.
+/// The largest coupling bound ([`COUPLING_SAFETY`] times
+/// [`coupled_speed_error`] or [`coupled_flow_error`]) at which a point is
+/// used: beyond a few per cent the first-order estimate stops holding.
 pub const MAX_COUPLING_BOUND: f64 = 0.03;
 
 /// Eq 2.9 turned round: the viscosity of a Newtonian fluid from the torque
@@ -195,6 +200,9 @@ fn krieger_integral(law: &Law, lo: f64, hi: f64) -> f64 {
 pub fn omega_per_torque(a: &Annulus, law: &Law, torque_n_m: f64) -> f64 {
     let tau1 = a.inner_stress_pa(torque_n_m);
     let tau2 = tau1 * a.radius_ratio().powi(2);
+    if torque_n_m <= 0.0 {
+        return 0.0;
+    }
     (law.rate_1_s(tau1) - law.rate_1_s(tau2)) / (2.0 * torque_n_m)
 }
 
@@ -286,7 +294,7 @@ fn axial_band_integral(
 
 /// The axial flow through the gap under `G = −dp/dz` with no rotation,
 /// m³/s (0 when the mud does not yield). The annular Poiseuille relation
-/// for the Herschel–Bulkley law, λ by bisection.
+/// for the Herschel–Bulkley law, λ by regula falsi (Illinois).
 pub fn axial_flow_m3_s(a: &Annulus, law: &Law, gradient_pa_m: f64) -> f64 {
     axial_solution(a, law, gradient_pa_m).map_or(0.0, |s| s.flow_m3_s)
 }
@@ -373,7 +381,8 @@ pub fn axial_solution(a: &Annulus, law: &Law, gradient_pa_m: f64) -> Option<Axia
     let inner = axial_band_integral(law, gradient_pa_m, lambda, ei, r1, 2);
     // The plug's own flux is in the by-parts form already (v' = 0 there).
     let flow = PI * (outer - inner);
-    if flow <= 0.0 {
+    // Not positive: no flow; not finite: a law with no consistency.
+    if !(flow.is_finite() && flow > 0.0) {
         return None;
     }
     let stress = |r: f64| axial_stress_pa(gradient_pa_m, lambda, r).abs();
@@ -395,16 +404,28 @@ pub fn axial_gradient_pa_m(a: &Annulus, law: &Law, flow_m3_s: f64) -> Option<f64
     let rate = 6.0 * flow_m3_s / a.area_m2() / a.gap_m();
     let mu = law.viscosity_pa_s(rate.max(1e-9));
     let guess = 8.0 * mu * flow_m3_s / (PI * annular_shape_m4(a));
+    let guess = if guess.is_finite() && guess > 0.0 {
+        guess
+    } else {
+        1.0
+    };
+    if !(law.consistency_k_pa_sn.is_finite() && law.consistency_k_pa_sn > 0.0) {
+        return None;
+    }
     let (mut lo, mut hi) = (guess, guess);
+    // At most 1100 quarterings or quadruplings: 1e-300 to 1e300 and beyond.
+    let mut steps = 0;
     while axial_flow_m3_s(a, law, lo) > flow_m3_s {
         lo *= 0.25;
-        if lo < 1e-300 {
+        steps += 1;
+        if lo < 1e-300 || steps > 1100 {
             return None;
         }
     }
     while axial_flow_m3_s(a, law, hi) < flow_m3_s {
         hi *= 4.0;
-        if !hi.is_finite() {
+        steps += 1;
+        if !hi.is_finite() || steps > 1100 {
             return None;
         }
     }
@@ -422,26 +443,117 @@ pub fn axial_gradient_pa_m(a: &Annulus, law: &Law, flow_m3_s: f64) -> Option<f64
     Some((lo * hi).sqrt())
 }
 
-/// The decoupled relations' relative error bound at a point where the
-/// stronger flow puts `strong_pa` on the inner wall and the weaker one
-/// `weak_pa` (module docs): with `s = weak/strong`, the stronger flow's
-/// rate at its stress is `γ̇(τ√(1+s²))/√(1+s²)`, off its decoupled value
-/// by `(s²/2)·|d ln γ̇/d ln τ − 1|` to second order; `d ln γ̇/d ln τ =
-/// τ/(n(τ − τy))`, so the bound grows without limit as the wall stress
-/// comes down to the yield stress (the weaker flow then unplugs mud the
-/// stronger one left at rest). Infinite when the stronger flow's wall is
-/// not yielded.
-pub fn coupling_bound(law: &Law, strong_pa: f64, weak_pa: f64) -> f64 {
-    if weak_pa <= 0.0 {
+/// How many times the first-order coupled estimate's departure from the
+/// decoupled relation the bound is (the estimate holds the other flow's
+/// decoupled stress field; the coupled flow moves it too).
+pub const COUPLING_SAFETY: f64 = 2.0;
+
+/// `∫_{lo}^{hi} f(r) dr` by 20-point Gauss–Legendre on `panels` panels.
+fn gauss_legendre_panels(f: impl Fn(f64) -> f64, lo: f64, hi: f64, panels: usize) -> f64 {
+    let h = (hi - lo) / panels as f64;
+    (0..panels)
+        .map(|p| h * gauss_legendre_01(|s| f(lo + h * (p as f64 + s))))
+        .sum()
+}
+
+/// The radius of zero axial stress under `G` with no rotation (the
+/// Newtonian one when the mud does not flow: its stress field is then not
+/// fixed by the flow).
+fn decoupled_lambda_m(a: &Annulus, law: &Law, gradient_pa_m: f64) -> f64 {
+    let (r1, r2) = (a.inner_radius_m, a.outer_radius_m);
+    axial_solution(a, law, gradient_pa_m).map_or_else(
+        || ((r2 * r2 - r1 * r1) / (2.0 * (r2 / r1).ln())).sqrt(),
+        |s| s.lambda_m,
+    )
+}
+
+/// Panels of the coupled estimates' quadrature across the gap (the total
+/// stress's yield onset is not at a node, so more panels than the
+/// decoupled relations need).
+const COUPLED_PANELS: usize = 8;
+
+/// The relative error of the decoupled Couette relation at a torque point
+/// taken with an axial gradient on, to first order: the speed with the
+/// rate split by the total stress `√(τ_rφ² + τ_rz²)` (`τ_rz` the decoupled
+/// axial field at `G`) over the speed without it, both by the same
+/// quadrature across the gap, less one. Positive for a shear-thinning mud
+/// (the axial flow thins it: more speed for the torque).
+pub fn coupled_speed_error(a: &Annulus, law: &Law, torque_n_m: f64, gradient_pa_m: f64) -> f64 {
+    if gradient_pa_m <= 0.0 || torque_n_m <= 0.0 {
         return 0.0;
     }
-    let excess = strong_pa - law.yield_stress_pa;
-    if strong_pa <= 0.0 || excess <= 0.0 {
-        return f64::INFINITY;
+    let lambda = decoupled_lambda_m(a, law, gradient_pa_m);
+    let c = torque_n_m / (2.0 * PI * a.torque_length_m);
+    let speed = |with_axial: bool| {
+        gauss_legendre_panels(
+            |r| {
+                let t_phi = c / (r * r);
+                let t_z = if with_axial {
+                    axial_stress_pa(gradient_pa_m, lambda, r)
+                } else {
+                    0.0
+                };
+                let t = t_phi.hypot(t_z);
+                law.rate_1_s(t) * t_phi / t / r
+            },
+            a.inner_radius_m,
+            a.outer_radius_m,
+            COUPLED_PANELS,
+        )
+    };
+    let plain = speed(false);
+    if plain <= 0.0 {
+        // The gap does not yield without the axial flow: any speed with it
+        // is the coupling's alone.
+        return if speed(true) > 0.0 {
+            f64::INFINITY
+        } else {
+            0.0
+        };
     }
-    let s = weak_pa / strong_pa;
-    let slope = strong_pa / (law.flow_behaviour_n * excess);
-    0.5 * s * s * (slope - 1.0).abs()
+    speed(true) / plain - 1.0
+}
+
+/// The relative error of the decoupled annular relation at an axial point
+/// taken with the inner cylinder turning under `torque_n_m`, to first
+/// order: the flux with the rate split by the total stress (`τ_rφ = C/r²`
+/// of that torque, `λ` found again for the split rates) over the flux
+/// without it, by the same quadrature, less one. Positive for a
+/// shear-thinning mud (the rotation thins it: more flux for the gradient).
+pub fn coupled_flow_error(a: &Annulus, law: &Law, gradient_pa_m: f64, torque_n_m: f64) -> f64 {
+    if gradient_pa_m <= 0.0 || torque_n_m <= 0.0 {
+        return 0.0;
+    }
+    let (r1, r2) = (a.inner_radius_m, a.outer_radius_m);
+    let c = torque_n_m / (2.0 * PI * a.torque_length_m);
+    let flux = |with_rotation: bool| {
+        let rate_z = |lambda: f64, r: f64| {
+            let t_z = axial_stress_pa(gradient_pa_m, lambda, r).abs();
+            let t_phi = if with_rotation { c / (r * r) } else { 0.0 };
+            let t = t_phi.hypot(t_z);
+            if t <= 0.0 {
+                0.0
+            } else {
+                law.rate_1_s(t) * t_z / t
+            }
+        };
+        let climb = |lambda: f64, lo: f64, hi: f64, power: i32| {
+            gauss_legendre_panels(
+                |r| r.powi(power) * rate_z(lambda, r),
+                lo,
+                hi,
+                COUPLED_PANELS,
+            )
+        };
+        let imbalance = |lambda: f64| climb(lambda, r1, lambda, 0) - climb(lambda, lambda, r2, 0);
+        let lambda = illinois(imbalance, r1, r2, 1e-12 * r2);
+        PI * (climb(lambda, lambda, r2, 2) - climb(lambda, r1, lambda, 2))
+    };
+    let plain = flux(false);
+    if plain <= 0.0 {
+        return if flux(true) > 0.0 { f64::INFINITY } else { 0.0 };
+    }
+    flux(true) / plain - 1.0
 }
 
 /// The Taylor number `Ta = Re² (R2 − R1)/R1` of the rotation, with `Re =
@@ -589,6 +701,44 @@ mod tests {
         };
         assert!(err(0.99).abs() < 1e-3, "{}", err(0.99));
         assert!(err(0.5).abs() > 0.05, "{}", err(0.5));
+    }
+
+    #[test]
+    fn the_coupling_estimates_have_the_signs_of_shear_thinning() {
+        let a = annulus(0.8);
+        let newtonian = Law::newtonian(0.05);
+        let t = a.torque_n_m(5.0);
+        assert!(coupled_speed_error(&a, &newtonian, t, 2.0e3).abs() < 1e-9);
+        assert!(coupled_flow_error(&a, &newtonian, 2.0e3, t).abs() < 1e-9);
+        let thinning = Law {
+            yield_stress_pa: 2.0,
+            consistency_k_pa_sn: 0.3,
+            flow_behaviour_n: 0.6,
+        };
+        // An axial flow thins the mud the torque turns: more speed.
+        assert!(coupled_speed_error(&a, &thinning, t, 2.0e3) > 0.0);
+        // A rotation thins the mud the gradient drives: more flux.
+        assert!(coupled_flow_error(&a, &thinning, 2.0e3, t) > 0.0);
+        assert_eq!(coupled_speed_error(&a, &thinning, t, 0.0), 0.0);
+    }
+
+    #[test]
+    fn an_inversion_of_a_degenerate_law_ends() {
+        let a = annulus(0.8);
+        let law = Law {
+            yield_stress_pa: 0.0,
+            consistency_k_pa_sn: 0.0,
+            flow_behaviour_n: 1.0,
+        };
+        // No consistency: any gradient drives an infinite flux, so no
+        // gradient gives this one; the search ends and says so (it used to
+        // spin on a zero first guess).
+        assert!(axial_gradient_pa_m(&a, &law, 1e-5).is_none());
+        // A flux at the bottom of the doubles: an answer or none, never a
+        // spin or a NaN.
+        let tiny = axial_gradient_pa_m(&a, &Law::newtonian(0.05), 5e-324);
+        assert!(tiny.is_none_or(|g| g.is_finite() && g > 0.0), "{tiny:?}");
+        assert_eq!(omega_per_torque(&a, &law, 0.0), 0.0);
     }
 
     #[test]

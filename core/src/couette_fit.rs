@@ -19,21 +19,29 @@
 //!   measured σ and the other variable's σ through the law's slope, with
 //!   the slopes of a first (Newtonian) fit, then again with those of each
 //!   law's own fit.
-//! - **Dropped points.** A torque point whose Taylor number is above 80 %
-//!   of the critical one (vortices add torque no laminar law has), and any
-//!   point taken with both flows on whose coupling bound is above
+//! - **Dropped points.** A point taken while the cylinder turns whose
+//!   Taylor number is above 80 % of the critical one (vortices add torque
+//!   no laminar law has: `taylor_vortices`), an axial point whose Reynolds
+//!   number is above 2000 (`turbulent`), and any point taken with both
+//!   flows on whose coupling bound is above
 //!   [`crate::couette::MAX_COUPLING_BOUND`]. The counts are reported.
 //! - **Coupling as a systematic.** The largest coupling bound of the
-//!   points a fit used is its `coupling_bound`: a relative error of the
-//!   stress every point shares in sign, so it is added to the viscosity's
-//!   σ (and to the agreement's covariance) whole, not averaged over the
-//!   points. It is 0 for the default sweeps, which take each flow alone.
+//!   points a fit used, as a relative error of the stress, is its
+//!   `coupling_bound`. Every point shares its sign, so it enters the
+//!   viscosity's σ (and the agreement's covariance) at its full size, in
+//!   quadrature with the statistical part, not divided down by the number
+//!   of points. It is 0 for the default sweeps, which take each flow
+//!   alone.
 //! - **Agreement.** At `k` shear rates log-spaced across the rates both
 //!   fits measured (`k` the larger of their parameter counts, so the
-//!   covariance of the difference is full rank), the difference of the two
-//!   fits' `ln τ` and its covariance (the two fits are independent: their
-//!   data are) give `χ² = dᵀ S⁻¹ d` with `k` degrees of freedom. They agree
-//!   when its p-value is at least [`AGREEMENT_LEVEL`].
+//!   covariance of the difference is full rank; `k = 1` at the geometric
+//!   middle when the common range is under a factor 1.5 or empty), the
+//!   difference of the two fits' `ln τ` and its covariance (the two fits
+//!   are independent: their data are) give `χ² = dᵀ S⁻¹ d` with `k`
+//!   degrees of freedom. They agree when its p-value is at least
+//!   [`AGREEMENT_LEVEL`]. A covariance that cannot be inverted (a law the
+//!   data cannot fix) gives no statistic: the torque's value (else the
+//!   flux's) is given, flagged `methods_unchecked`.
 //! - **Combined.** When they agree, one law is fitted to both sets of
 //!   points at once (chosen by the same rule); its viscosity at the
 //!   reference shear rate is the station's value. When they disagree
@@ -177,31 +185,32 @@ impl LeastSquares for Data<'_> {
     }
 }
 
-/// The decoupled relations' error bound at a point under a law
-/// ([`couette::coupling_bound`]).
+/// The decoupled relations' error bound at a point under a law, relative,
+/// in the point's own variable (speed or flux): [`couette::COUPLING_SAFETY`]
+/// times the first-order coupled estimate's departure. 0 for a point taken
+/// with the other flow off.
 fn coupling_of(setup: &CouetteSetup, law: &Law, p: &Point) -> f64 {
     let a = &setup.annulus;
-    let axial_stress = |g: f64| {
-        if g <= 0.0 {
-            return 0.0;
-        }
-        couette::axial_solution(a, law, g).map_or(0.5 * g * a.gap_m(), |s| s.wall_stresses_pa.0)
-    };
-    match p {
-        Point::Torque(t) => couette::coupling_bound(
-            law,
-            a.inner_stress_pa(t.torque_n_m),
-            axial_stress(t.gradient_pa_m),
-        ),
+    let err = match p {
+        Point::Torque(t) => couette::coupled_speed_error(a, law, t.torque_n_m, t.gradient_pa_m),
         Point::Axial(x) => {
-            let rot = if x.omega_rad_s > 0.0 {
-                couette::torque_n_m(a, law, x.omega_rad_s).map_or(0.0, |t| a.inner_stress_pa(t))
-            } else {
-                0.0
-            };
-            couette::coupling_bound(law, axial_stress(x.gradient_pa_m), rot)
+            if x.omega_rad_s <= 0.0 {
+                return 0.0;
+            }
+            match couette::torque_n_m(a, law, x.omega_rad_s) {
+                Some(torque) => couette::coupled_flow_error(a, law, x.gradient_pa_m, torque),
+                None => f64::INFINITY,
+            }
         }
-    }
+    };
+    couette::COUPLING_SAFETY * err.abs()
+}
+
+/// A relative error of a speed or flux at fixed stress as one of the
+/// stress at fixed rate: `d ln τ/d ln γ̇ ≤ n` for these laws, so at most
+/// `max(1, n)` times (conservative for a shear-thinning mud).
+fn as_stress_error(law: &Law, rate_error: f64) -> f64 {
+    rate_error * law.flow_behaviour_n.max(1.0)
 }
 
 /// A point's effective σ under a law, in its residual's variable.
@@ -254,14 +263,16 @@ pub struct FlowCurveFit {
     pub dof: usize,
     /// Points fitted.
     pub points_used: usize,
-    /// Points dropped (vortices, coupling too strong).
+    /// Points not fitted: not finite or not positive, vortices or
+    /// turbulence, coupling too strong.
     pub points_dropped: usize,
     /// Shear rates the points covered, 1/s.
     pub rate_range_1_s: (f64, f64),
     /// The χ² test says the law misfits; the σ include the misfit.
     pub misfit: bool,
-    /// The decoupled relations' error bound, relative, the largest of the
-    /// points used (0 when every point had one flow alone).
+    /// The decoupled relations' error bound as a relative error of the
+    /// stress, from the largest of the points used (0 when every point had
+    /// one flow alone).
     pub coupling_bound: f64,
     th: [f64; P],
     free: [bool; P],
@@ -284,13 +295,21 @@ impl FlowCurveFit {
         (f(&self.th), g)
     }
 
-    /// Viscosity at a shear rate and its standard uncertainty, Pa·s.
+    /// Viscosity at a shear rate and its standard uncertainty, Pa·s (an
+    /// infinite σ when the fit cannot tell it).
     pub fn viscosity_at(&self, rate_1_s: f64) -> (f64, f64) {
         let (ln_tau, g) = self.ln_stress_and_gradient(rate_1_s);
         let idx = levmar::free_index(&self.free);
         let eta = ln_tau.exp() / rate_1_s;
-        let var = quad(&self.cov, &idx, &g).max(0.0) + self.coupling_bound.powi(2);
-        (eta, eta * var.sqrt())
+        // A variance that is negative or not finite (a covariance the data
+        // could not fix) is no σ: infinite, never the coupling term alone.
+        let stat = quad(&self.cov, &idx, &g);
+        let stat = if stat.is_finite() && stat >= 0.0 {
+            stat
+        } else {
+            f64::INFINITY
+        };
+        (eta, eta * (stat + self.coupling_bound.powi(2)).sqrt())
     }
 }
 
@@ -432,9 +451,13 @@ fn fit_all(
                 .iter()
                 .filter(|w| w.model == model)
                 .map(|w| {
-                    let d = data_for(&w.law);
-                    let mut fit = fit_law(&d, model, w.th)?;
-                    finish(setup, &d, &mut fit);
+                    // From the warm fit's σ, then once more with the new
+                    // fit's own, so every candidate is judged under its own
+                    // law's σ as the cold path's are.
+                    let first = fit_law(&data_for(&w.law), model, w.th)?;
+                    let own = data_for(&first.law);
+                    let mut fit = fit_law(&own, model, first.th)?;
+                    finish(setup, &own, &mut fit);
                     Some(fit)
                 })
                 .collect();
@@ -509,31 +532,76 @@ fn finish(setup: &CouetteSetup, d: &Data, fit: &mut FlowCurveFit) {
 }
 
 /// The points a fit may use under a preliminary law, and how many it drops.
-fn usable(setup: &CouetteSetup, law: &Law, points: &[Point]) -> (Vec<Point>, usize, bool) {
+fn usable(setup: &CouetteSetup, law: &Law, points: &[Point]) -> (Vec<Point>, usize, Unstable) {
     let a = &setup.annulus;
-    let mut vortices = false;
+    let mut unstable = Unstable::default();
+    // Taylor's test of a rotation at `omega` with the torque it takes.
+    let vortex = |omega: f64, torque: Option<f64>| {
+        let rate = torque.map_or(0.0, |t| couette::inner_rate_1_s(a, law, t));
+        if omega <= 0.0 || rate <= 0.0 {
+            return false;
+        }
+        let ta = couette::taylor_number(a, omega, setup.density_kg_m3, law.viscosity_pa_s(rate));
+        ta > TAYLOR_MARGIN * CRITICAL_TAYLOR_NUMBER
+    };
     let kept: Vec<Point> = points
         .iter()
         .copied()
         .filter(|p| {
-            if let Point::Torque(t) = p {
-                let rate = couette::inner_rate_1_s(a, law, t.torque_n_m);
-                let eta = if rate > 0.0 {
-                    law.viscosity_pa_s(rate)
-                } else {
-                    f64::INFINITY
-                };
-                let ta = couette::taylor_number(a, t.omega_rad_s, setup.density_kg_m3, eta);
-                if ta > TAYLOR_MARGIN * CRITICAL_TAYLOR_NUMBER {
-                    vortices = true;
-                    return false;
+            match p {
+                Point::Torque(t) => {
+                    if vortex(t.omega_rad_s, Some(t.torque_n_m)) {
+                        unstable.vortices = true;
+                        return false;
+                    }
+                }
+                Point::Axial(x) => {
+                    if x.omega_rad_s > 0.0
+                        && vortex(x.omega_rad_s, couette::torque_n_m(a, law, x.omega_rad_s))
+                    {
+                        unstable.vortices = true;
+                        return false;
+                    }
+                    if axial_reynolds(setup, law, x) > AXIAL_LAMINAR_RE {
+                        unstable.turbulent = true;
+                        return false;
+                    }
                 }
             }
             coupling_of(setup, law, p) <= MAX_COUPLING_BOUND
         })
         .collect();
     let dropped = points.len() - kept.len();
-    (kept, dropped, vortices)
+    (kept, dropped, unstable)
+}
+
+/// What made a sweep drop points for their flow, not their data.
+#[derive(Debug, Clone, Copy, Default)]
+struct Unstable {
+    /// Taylor vortices.
+    vortices: bool,
+    /// An axial flow past the laminar limit.
+    turbulent: bool,
+}
+
+/// The annular flow's laminar limit in [`axial_reynolds`]: pipe flow's
+/// 2100 less a margin (annuli go turbulent at about the same Reynolds
+/// number on the hydraulic diameter; Hanks 1979).
+const AXIAL_LAMINAR_RE: f64 = 2000.0;
+
+/// The axial flow's Reynolds number `ρ v̄ D_h/η_w`, `D_h = 2 (R2 − R1)`,
+/// `η_w` the apparent viscosity at the larger wall rate.
+fn axial_reynolds(setup: &CouetteSetup, law: &Law, x: &AxialPoint) -> f64 {
+    let a = &setup.annulus;
+    let Some(sol) = couette::axial_solution(a, law, x.gradient_pa_m) else {
+        return 0.0;
+    };
+    let rate = sol.wall_rates_1_s.0.max(sol.wall_rates_1_s.1);
+    if rate <= 0.0 {
+        return 0.0;
+    }
+    let v = x.flow_m3_s / a.area_m2();
+    setup.density_kg_m3 * v * 2.0 * a.gap_m() / law.viscosity_pa_s(rate)
 }
 
 /// The yield-stress ceiling: below the smallest inner-wall stress of the
@@ -571,9 +639,12 @@ fn fit_side(setup: &CouetteSetup, points: &[Point], flags: &mut Vec<Flag>) -> Op
     let ceiling = ceiling_of(&setup.annulus, &good);
     let prelim = fit_all(setup, &good, ceiling, &[]);
     let law = tube_fit::choose(&prelim, true)?.law;
-    let (kept, dropped, vortices) = usable(setup, &law, &good);
-    if vortices && !flags.contains(&Flag::TaylorVortices) {
+    let (kept, dropped, unstable) = usable(setup, &law, &good);
+    if unstable.vortices && !flags.contains(&Flag::TaylorVortices) {
         flags.push(Flag::TaylorVortices);
+    }
+    if unstable.turbulent && !flags.contains(&Flag::Turbulent) {
+        flags.push(Flag::Turbulent);
     }
     if kept.len() < MIN_POINTS {
         return None;
@@ -611,10 +682,11 @@ fn chosen_of(
 ) -> Option<FlowCurveFit> {
     let mut chosen = tube_fit::choose(fits, true)?.clone();
     chosen.points_dropped = dropped;
-    chosen.coupling_bound = kept
+    let worst = kept
         .iter()
         .map(|p| coupling_of(setup, &chosen.law, p))
         .fold(0.0, f64::max);
+    chosen.coupling_bound = as_stress_error(&chosen.law, worst);
     Some(chosen)
 }
 
@@ -651,7 +723,7 @@ fn point_is_finite(p: &Point) -> bool {
 }
 
 /// The agreement of two fits over the rates both measured.
-fn agreement(t: &FlowCurveFit, x: &FlowCurveFit) -> Agreement {
+fn agreement(t: &FlowCurveFit, x: &FlowCurveFit) -> Option<Agreement> {
     let k = t
         .free
         .iter()
@@ -693,18 +765,22 @@ fn agreement(t: &FlowCurveFit, x: &FlowCurveFit) -> Agreement {
                 + x.coupling_bound.powi(2);
         }
     }
-    let chi2 = tube_fit::solve_spd(s, d, k)
-        .map_or(f64::INFINITY, |sol| (0..k).map(|p| d[p] * sol[p]).sum());
-    Agreement {
+    // A covariance that is not finite or not positive definite (a law
+    // the data cannot fix) tells nothing: no agreement statistic.
+    if !s[..k]
+        .iter()
+        .all(|row| row[..k].iter().all(|v| v.is_finite()))
+    {
+        return None;
+    }
+    let sol = tube_fit::solve_spd(s, d, k)?;
+    let chi2: f64 = (0..k).map(|p| d[p] * sol[p]).sum();
+    chi2.is_finite().then(|| Agreement {
         chi2,
         dof: k,
-        p_value: if chi2.is_finite() {
-            stats::chi2_p_value(chi2, k)
-        } else {
-            0.0
-        },
+        p_value: stats::chi2_p_value(chi2, k),
         rates_1_s: rates,
-    }
+    })
 }
 
 /// `gᵀ C h` over the free parameters (compact order of `cov`).
@@ -732,7 +808,7 @@ pub fn analyse(
     let torque = fit_side(setup, &tp, &mut flags);
     let axial = fit_side(setup, &ap, &mut flags);
     let agreement = match (&torque, &axial) {
-        (Some(t), Some(x)) => Some(agreement(&t.chosen, &x.chosen)),
+        (Some(t), Some(x)) => agreement(&t.chosen, &x.chosen),
         _ => None,
     };
     let combined = match (&agreement, &torque, &axial) {
@@ -740,6 +816,21 @@ pub fn analyse(
         (Some(_), _, _) => {
             flags.push(Flag::MethodsDisagree);
             None
+        }
+        // Both fitted but one cannot be told well enough to compare (an
+        // infinite covariance): the torque's (eq 2.9), else the flux's,
+        // whichever has a finite σ, unchecked.
+        (None, Some(t), Some(x)) => {
+            flags.push(Flag::MethodsUnchecked);
+            [t, x]
+                .into_iter()
+                .find(|side| {
+                    side.chosen
+                        .viscosity_at(setup.reference_shear_rate_1_s)
+                        .1
+                        .is_finite()
+                })
+                .map(|side| side.chosen.clone())
         }
         // One method alone: its fit, unchecked by the other.
         (None, Some(only), None) | (None, None, Some(only)) => {
@@ -760,9 +851,14 @@ pub fn analyse(
         None if !flags.contains(&Flag::MethodsDisagree) => flags.push(Flag::NoFlowCurve),
         None => {}
     }
+    // A value whose σ is not finite is not given.
     let viscosity_pa_s = combined
         .as_ref()
-        .map(|c| c.viscosity_at(setup.reference_shear_rate_1_s));
+        .map(|c| c.viscosity_at(setup.reference_shear_rate_1_s))
+        .filter(|(eta, std)| eta.is_finite() && std.is_finite());
+    if combined.is_some() && viscosity_pa_s.is_none() && !flags.contains(&Flag::NoFlowCurve) {
+        flags.push(Flag::NoFlowCurve);
+    }
     CouetteAnalysis {
         torque: torque.map(|s| s.chosen),
         axial: axial.map(|s| s.chosen),

@@ -69,8 +69,8 @@ pub struct HelicalFlow {
 }
 
 /// Grid cells across the gap. Graded towards both walls, where the rates
-/// are largest; 600 cells put the flux within 1e-5 of a converged value
-/// for `n ≥ 0.3` (a test checks against 2400).
+/// are largest; 600 cells put a Herschel–Bulkley mud's flux within 1e-4
+/// and its torque within 1e-5 of 2400 cells' (a test, `n` 0.6).
 const CELLS: usize = 600;
 
 /// The sim's inverse of the fluid's law: the shear rate at a stress.

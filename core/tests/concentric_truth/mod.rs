@@ -147,6 +147,21 @@ pub fn scenes() -> Vec<Scene> {
             low_gradient_pa_m: 300.0,
             low_speed_rad_s: 1.0,
         },
+        // The same with a yield stress, where the coupling is strongest
+        // (the axial flow unplugs mud the rotation left at rest).
+        Scene {
+            name: "yield-stress mud, helical points",
+            rheology: Rheology::HerschelBulkley {
+                yield_stress_pa: 6.0,
+                consistency_k_pa_sn: 0.3,
+                flow_behaviour_n: 0.7,
+            },
+            slip: 0.0,
+            speeds_rad_s: log_spaced(4.0, 60.0, 8),
+            gradients_pa_m: log_spaced(7.0e3, 2.0e4, 8),
+            low_gradient_pa_m: 600.0,
+            low_speed_rad_s: 1.0,
+        },
     ]
 }
 
