@@ -9,8 +9,9 @@
 //! the power-law mud with helical points (each sweep with the other flow
 //! on, weak); `CONCENTRIC_SEEDS` seeds (default 30) per scene and count.
 //!
-//! Measured: the share of intervals with a combined viscosity (the rest
-//! flagged `methods_disagree` or without a fit); over those, the 95th
+//! Measured: the share of intervals that give a viscosity (the rest
+//! flagged `methods_disagree` or without a fit), and of those how many
+//! from one method alone (`methods_unchecked`); over those, the 95th
 //! percentile of |error| of the viscosity at 100 1/s (%), the median
 //! stated σ (%), and the share within 2 σ of the truth; the median time of
 //! one analysis. The period is the sweeps' dwell, `points × (SPEED_STEP_S +
@@ -27,6 +28,7 @@ mod svg;
 
 use concentric_truth::{measure, scenes, setup};
 use rheo_core::couette_fit::analyse;
+use rheo_core::record::Flag;
 use std::fmt::Write as _;
 use std::time::Instant;
 
@@ -42,6 +44,7 @@ struct Row {
     period_s: f64,
     runs: usize,
     combined: usize,
+    unchecked: usize,
     err_p95_pct: f64,
     sigma_median_pct: f64,
     within_2_sigma: f64,
@@ -68,7 +71,7 @@ fn main() {
             let scene = Scene::with_points(base.clone(), points);
             let truth = scene.truth_viscosity_pa_s();
             let (mut err, mut sig, mut times) = (Vec::new(), Vec::new(), Vec::new());
-            let (mut combined, mut within) = (0, 0);
+            let (mut combined, mut unchecked, mut within) = (0, 0, 0);
             for seed in 0..seeds {
                 let (tp, ap) = measure(&scene, 50_000 + 1000 * k as u64 + seed);
                 let t0 = Instant::now();
@@ -78,6 +81,7 @@ fn main() {
                     continue;
                 };
                 combined += 1;
+                unchecked += usize::from(a.flags.contains(&Flag::MethodsUnchecked));
                 err.push(100.0 * (eta / truth - 1.0).abs());
                 sig.push(100.0 * std / eta);
                 within += usize::from((eta - truth).abs() <= 2.0 * std);
@@ -88,13 +92,14 @@ fn main() {
                 period_s: points as f64 * (SPEED_STEP_S + FLOW_STEP_S),
                 runs: seeds as usize,
                 combined,
+                unchecked,
                 err_p95_pct: percentile(&mut err, 0.95),
                 sigma_median_pct: percentile(&mut sig, 0.5),
                 within_2_sigma: within as f64 / combined.max(1) as f64,
                 time_ms: percentile(&mut times, 0.5),
             };
             println!(
-                "{:32} {points:3} points ({:4.0} s): combined {combined}/{seeds}, p95 |Δη| {:.2} %, median σ {:.2} %, {:.0} % within 2σ, {:.0} ms",
+                "{:32} {points:3} points ({:4.0} s): value {combined}/{seeds} ({unchecked} unchecked), p95 |Δη| {:.2} %, median σ {:.2} %, {:.0} % within 2σ, {:.0} ms",
                 row.scene,
                 row.period_s,
                 row.err_p95_pct,
@@ -107,17 +112,18 @@ fn main() {
     }
     let docs = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs");
     let mut csv = String::from(
-        "scene,points_per_sweep,period_s,runs,combined,viscosity_rel_err_p95_pct,stated_sigma_median_pct,within_2_sigma,median_time_ms\n",
+        "scene,points_per_sweep,period_s,runs,value_given,unchecked,viscosity_rel_err_p95_pct,stated_sigma_median_pct,within_2_sigma,median_time_ms\n",
     );
     for r in &rows {
         let _ = writeln!(
             csv,
-            "\"{}\",{},{:.0},{},{},{:.3},{:.3},{:.3},{:.1}",
+            "\"{}\",{},{:.0},{},{},{},{:.3},{:.3},{:.3},{:.1}",
             r.scene,
             r.points,
             r.period_s,
             r.runs,
             r.combined,
+            r.unchecked,
             r.err_p95_pct,
             r.sigma_median_pct,
             r.within_2_sigma,
@@ -171,7 +177,7 @@ fn chart(rows: &[Row]) -> String {
     svg::log_log_chart(
         "Concentric cylinders: accuracy and time against the interval's period",
         &names,
-        "sim's coupled helical flow; 0.5 % torque, 1 % flow noise; intervals with a combined value",
+        "sim's coupled helical flow; 0.5 % torque, 1 % flow noise; intervals that give a value",
         "period of the sweeps (s)",
         &ticks,
         &panels,

@@ -142,3 +142,35 @@ fn bad_points_are_left_out_not_fitted() {
     let none = couette_fit::analyse(&[], &[], &setup(870.0));
     assert!(none.viscosity_pa_s.is_none() && none.flags.contains(&Flag::NoFlowCurve));
 }
+
+#[test]
+fn sweeps_over_different_rates_are_compared_not_called_inconsistent() {
+    // Oil: the torque sweep at low rates only, the flow sweep at high
+    // rates only; the two ranges do not meet. A Newtonian oil is one law
+    // at every rate, so the two must not be called inconsistent.
+    let mut scene = scenes().remove(0);
+    scene.speeds_rad_s = concentric_truth::log_spaced(0.5, 2.0, 6);
+    scene.gradients_pa_m = concentric_truth::log_spaced(2.0e4, 6.0e4, 6);
+    let truth_eta = scene.truth_viscosity_pa_s();
+    let mut agreed = 0;
+    for seed in 0..4 {
+        let (tp, ap) = measure(&scene, 3000 + seed);
+        let a = couette_fit::analyse(&tp, &ap, &setup(870.0));
+        let t = a.torque.as_ref().expect("a torque fit");
+        let x = a.axial.as_ref().expect("an axial fit");
+        assert!(
+            t.rate_range_1_s.1 < x.rate_range_1_s.0,
+            "{:?} {:?}",
+            t.rate_range_1_s,
+            x.rate_range_1_s
+        );
+        let ag = a.agreement.as_ref().expect("an agreement statistic");
+        assert_eq!(ag.dof, 1, "one rate between the ranges");
+        if ag.agree() {
+            agreed += 1;
+            let (eta, std) = a.viscosity_pa_s.unwrap();
+            assert!((eta - truth_eta).abs() < 3.0 * std, "{eta} ± {std}");
+        }
+    }
+    assert!(agreed >= 3, "agreed {agreed}/4");
+}
