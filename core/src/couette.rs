@@ -215,7 +215,7 @@ pub fn torque_n_m(a: &Annulus, law: &Law, target_rad_s: f64) -> Option<f64> {
     }
     // The torque at which the inner wall just yields, and one that turns
     // faster than asked.
-    let mut lo = a.torque_n_m(law.yield_stress_pa).max(1e-30);
+    let lo = a.torque_n_m(law.yield_stress_pa).max(1e-30);
     let mut hi = lo.max(a.torque_n_m(law.stress_pa(target_rad_s)) * 2.0 + 1e-30);
     while omega_rad_s(a, law, hi) < target_rad_s {
         hi *= 4.0;
@@ -223,18 +223,31 @@ pub fn torque_n_m(a: &Annulus, law: &Law, target_rad_s: f64) -> Option<f64> {
             return None;
         }
     }
+    Some(bisect_geometric(
+        |t| omega_rad_s(a, law, t) < target_rad_s,
+        lo,
+        hi,
+        1e-13,
+    ))
+}
+
+/// The point where an increasing function crosses a level, by bisection
+/// on the logarithm within the bracket `[lo, hi]` (both positive):
+/// `below(x)` says whether the function is still under the level at `x`.
+/// Stops when `hi/lo − 1 < rel_tol`, or after 200 halvings.
+fn bisect_geometric(below: impl Fn(f64) -> bool, mut lo: f64, mut hi: f64, rel_tol: f64) -> f64 {
     for _ in 0..200 {
         let mid = (lo * hi).sqrt();
-        if omega_rad_s(a, law, mid) < target_rad_s {
+        if below(mid) {
             lo = mid;
         } else {
             hi = mid;
         }
-        if hi / lo - 1.0 < 1e-13 {
+        if hi / lo - 1.0 < rel_tol {
             break;
         }
     }
-    Some((lo * hi).sqrt())
+    (lo * hi).sqrt()
 }
 
 /// The narrow-gap approximation the textbooks give: the rate is taken
@@ -429,18 +442,12 @@ pub fn axial_gradient_pa_m(a: &Annulus, law: &Law, flow_m3_s: f64) -> Option<f64
             return None;
         }
     }
-    for _ in 0..200 {
-        let mid = (lo * hi).sqrt();
-        if axial_flow_m3_s(a, law, mid) < flow_m3_s {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-        if hi / lo - 1.0 < 1e-12 {
-            break;
-        }
-    }
-    Some((lo * hi).sqrt())
+    Some(bisect_geometric(
+        |g| axial_flow_m3_s(a, law, g) < flow_m3_s,
+        lo,
+        hi,
+        1e-12,
+    ))
 }
 
 /// How many times the first-order coupled estimate's departure from the

@@ -54,7 +54,7 @@ use crate::couette::{self, Annulus, Law, CRITICAL_TAYLOR_NUMBER, MAX_COUPLING_BO
 use crate::levmar::{self, quad, LeastSquares};
 use crate::record::Flag;
 use crate::stats;
-use crate::tube_fit::{self, Candidate, Model, MISFIT_LEVEL, N_RANGE, P};
+use crate::tube_fit::{self, Candidate, Model, I_LNK, I_N, I_TY, MISFIT_LEVEL, N_RANGE, P};
 
 /// The fits agree when the p-value of their difference is at least this.
 pub const AGREEMENT_LEVEL: f64 = 0.01;
@@ -65,10 +65,6 @@ pub const MIN_POINTS: usize = 3;
 /// Fraction of the critical Taylor number above which a torque point is
 /// dropped.
 const TAYLOR_MARGIN: f64 = 0.8;
-
-const I_TY: usize = 0;
-const I_LNK: usize = 1;
-const I_N: usize = 2;
 
 /// One point of the speed sweep.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -124,7 +120,7 @@ enum Point {
 /// The points of one fit with their effective σ.
 struct Data<'a> {
     annulus: &'a Annulus,
-    points: Vec<Point>,
+    points: &'a [Point],
     sigma: Vec<f64>,
     /// Ceiling of `τy`: the smallest stress any point's flow needs.
     yield_ceiling_pa: f64,
@@ -426,7 +422,7 @@ fn fit_all(
     let a = &setup.annulus;
     let data_for = |law: &Law| Data {
         annulus: a,
-        points: points.to_vec(),
+        points,
         sigma: points
             .iter()
             .map(|p| effective_sigma(setup, law, p))

@@ -119,9 +119,11 @@ pub const MISFIT_LEVEL: f64 = 0.001;
 /// under 0.5 %).
 pub const MISFIT_REL_RMS: f64 = 0.01;
 
-const I_TY: usize = 0;
-const I_LNK: usize = 1;
-const I_N: usize = 2;
+/// Where `τy`, `ln K` and `n` sit in the small fits' parameter arrays
+/// (this one's and the concentric cylinders', [`crate::couette_fit`]).
+pub(crate) const I_TY: usize = 0;
+pub(crate) const I_LNK: usize = 1;
+pub(crate) const I_N: usize = 2;
 const I_K: usize = 3;
 /// The parameter count of the small fits' arrays (this one's `[τy, ln K, n, k]`).
 pub(crate) const P: usize = 4;

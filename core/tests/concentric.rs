@@ -6,7 +6,7 @@
 
 mod concentric_truth;
 
-use concentric_truth::{annulus, gap, measure, scenes, setup, truth_stress, REFERENCE_RATE_1_S};
+use concentric_truth::{annulus, gap, measure, scenes, setup, REFERENCE_RATE_1_S};
 use device_sim::concentric::helical_flow;
 use device_sim::fluid::{Fluid, Rheology};
 use rheo_core::couette::{self, Law};
@@ -60,7 +60,7 @@ fn every_unflagged_value_covers_its_truth() {
     let mut report = Vec::new();
     let (mut within, mut total, mut false_alarms) = (0, 0, 0);
     for (k, scene) in scenes().into_iter().enumerate() {
-        let truth_eta = truth_stress(&scene.rheology, REFERENCE_RATE_1_S) / REFERENCE_RATE_1_S;
+        let truth_eta = scene.truth_viscosity_pa_s();
         for seed in 0..6 {
             let (tp, ap) = measure(&scene, 1000 + 100 * k as u64 + seed);
             let a = couette_fit::analyse(&tp, &ap, &setup(1300.0));
@@ -110,7 +110,7 @@ fn wall_slip_makes_the_two_methods_disagree() {
     let mut scene = scenes().remove(1);
     scene.name = "power-law mud, slipping";
     scene.slip = 4e-4;
-    let truth_eta = truth_stress(&scene.rheology, REFERENCE_RATE_1_S) / REFERENCE_RATE_1_S;
+    let truth_eta = scene.truth_viscosity_pa_s();
     let mut caught = 0;
     for seed in 0..4 {
         let (tp, ap) = measure(&scene, 2000 + seed);

@@ -71,22 +71,8 @@ impl Scene {
 
     /// The truth's viscosity at the reference rate, Pa·s.
     pub fn truth_viscosity_pa_s(&self) -> f64 {
-        truth_stress(&self.rheology, REFERENCE_RATE_1_S) / REFERENCE_RATE_1_S
-    }
-}
-
-pub fn truth_stress(r: &Rheology, rate: f64) -> f64 {
-    match *r {
-        Rheology::Newtonian { viscosity_pa_s } => viscosity_pa_s * rate,
-        Rheology::PowerLaw {
-            consistency_k_pa_sn: k,
-            flow_behaviour_n: n,
-        } => k * rate.powf(n),
-        Rheology::HerschelBulkley {
-            yield_stress_pa,
-            consistency_k_pa_sn: k,
-            flow_behaviour_n: n,
-        } => yield_stress_pa + k * rate.powf(n),
+        // The sim's own law, with no suspension: the mud the plant flows.
+        Fluid::new(self.rheology, 1300.0, None).apparent_viscosity_pa_s(REFERENCE_RATE_1_S)
     }
 }
 
