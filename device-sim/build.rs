@@ -15,7 +15,14 @@ use std::path::Path;
 /// The families, in their order: a name's family is the first prefix it
 /// starts with.
 const FAMILIES: &[&str] = &[
-    "helical-", "water", "oil", "mud-", "quick-", "fault-", "load-",
+    "helical-",
+    "concentric-",
+    "water",
+    "oil",
+    "mud-",
+    "quick-",
+    "fault-",
+    "load-",
 ];
 
 fn main() {

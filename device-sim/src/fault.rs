@@ -93,6 +93,12 @@ pub enum FaultKind {
     /// and standard ids of station slots nobody configured), as a shared
     /// rig bus carries it. Never decoded by a station.
     BusChatter(f64),
+    /// `motor_stall`: the concentric rig's rotor is blocked: CM1 reads 0
+    /// whatever its setpoint, CT2 the drive's limit torque while told to turn.
+    MotorStall,
+    /// `wall_slip`: the concentric rig's mud slips at both walls with the
+    /// Mooney coefficient `value` m/(Pa·s).
+    WallSlip(f64),
     /// `garbage_burst`: `value` frames/s that do not decode (unknown ids in
     /// the stations' range, wrong lengths, remote frames).
     GarbageBurst(f64),
@@ -188,6 +194,14 @@ impl FaultSpec {
             "gas_slug" => FaultKind::GasSlug(value()?.clamp(0.0, 0.5)),
             "bus_chatter" => FaultKind::BusChatter(rate()?),
             "garbage_burst" => FaultKind::GarbageBurst(rate()?),
+            "motor_stall" => FaultKind::MotorStall,
+            "wall_slip" => {
+                let beta = value()?;
+                if !(0.0..=1e-2).contains(&beta) {
+                    return Err("wall_slip needs a value in 0..=0.01 m/(Pa·s)".into());
+                }
+                FaultKind::WallSlip(beta)
+            }
             other => return Err(format!("unknown fault kind {other:?}")),
         };
         let slot =

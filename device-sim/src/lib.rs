@@ -1,4 +1,4 @@
-//! The simulated Marsh-funnel rig (report Fig. 2.1) for tests, CI and `rheod demo`.
+//! The simulated rigs (report Fig. 2.1, 2.9 and 2.2/2.3) for tests, CI and `rheod demo`.
 //!
 //! This crate owns the plant physics ([`fluid`], [`plant`]), the scenes that
 //! describe a simulated situation ([`scene`]) and the faults injected into it
@@ -10,6 +10,7 @@
 //! knows only the wire protocol, as a real rig does.
 
 pub mod concentric;
+pub mod concentric_rig;
 pub mod duct;
 pub mod duct_hb;
 pub mod duct_seed;

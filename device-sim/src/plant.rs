@@ -23,6 +23,7 @@
 //!   temperature ([`crate::thermal`]) in the tube, the helical channels and
 //!   what enters the tank (the tank keeps the density of what it took in).
 
+use crate::concentric_rig::ConcentricRig;
 use crate::fault::{Fault, FaultInjector, FaultKind};
 use crate::fluid::{Fluid, G_M_S2};
 use crate::helical::HelicalRig;
@@ -118,6 +119,8 @@ struct Rig {
     instruments: Vec<Instrument>,
     /// A helical-channel rig in this slot instead of the Marsh physics.
     helical: Option<Box<HelicalRig>>,
+    /// A concentric-cylinder rig in this slot instead of the Marsh physics.
+    concentric: Option<Box<ConcentricRig>>,
     /// Structure `λ` of the mud in the measuring tube (thixotropic fluids):
     /// builds while the tube is at rest, breaks down with the wall shear rate
     /// while it flows.
@@ -179,6 +182,8 @@ impl Plant {
                 }
                 let components: &[Component] = if scene.helical.is_some() {
                     &Component::HELICAL
+                } else if scene.concentric.is_some() {
+                    &Component::CONCENTRIC
                 } else {
                     &Component::MARSH
                 };
@@ -259,6 +264,9 @@ impl Plant {
                         .helical
                         .clone()
                         .map(|hx| Box::new(HelicalRig::new(hx, &scene.fluid))),
+                    concentric: scene
+                        .concentric
+                        .map(|cx| Box::new(ConcentricRig::new(cx, &scene.fluid))),
                     // The tube starts full of line mud, broken down by circulation.
                     tube_structure: scene
                         .fluid
@@ -408,6 +416,14 @@ impl Plant {
                     Command::ThrottleSetpoint { opening_pct } => {
                         if let Some(hx) = &mut rig.helical {
                             hx.set_opening(opening_pct);
+                        }
+                        if let Some(cx) = &mut rig.concentric {
+                            cx.set_opening(opening_pct);
+                        }
+                    }
+                    Command::MotorSpeed { speed_rad_s } => {
+                        if let Some(cx) = &mut rig.concentric {
+                            cx.set_speed(speed_rad_s);
                         }
                     }
                 }
@@ -733,6 +749,9 @@ impl Rig {
         if let Some(hx) = &mut self.helical {
             hx.set_fluid(&fluid);
         }
+        if let Some(cx) = &mut self.concentric {
+            cx.set_fluid(&fluid);
+        }
     }
 
     fn valve(&self, c: Component) -> f64 {
@@ -782,6 +801,11 @@ impl Rig {
         if let Some(hx) = &mut self.helical {
             hx.set_opening(100.0);
         }
+        // The concentric rig's drive stops and its valve opens.
+        if let Some(cx) = &mut self.concentric {
+            cx.set_speed(0.0);
+            cx.set_opening(100.0);
+        }
     }
 
     /// Whether the command watchdog holds the actuators in their safe state.
@@ -805,6 +829,11 @@ impl Rig {
             }
             // A weak compressor once it is told to run.
             FaultKind::CompressorWeak(_) => self.compressor_on,
+            // A blocked rotor once it is told to turn.
+            FaultKind::MotorStall => self
+                .concentric
+                .as_ref()
+                .is_some_and(|c| c.speed_cmd_rad_s > 0.0),
             _ => true,
         }
     }
@@ -813,6 +842,17 @@ impl Rig {
         let dt = STEP_S;
         if let Some(hx) = &mut self.helical {
             hx.step(dt, line_pa);
+            return;
+        }
+        if let Some(cx) = &mut self.concentric {
+            let slip = faults
+                .iter()
+                .find_map(|f| match *f {
+                    FaultKind::WallSlip(beta) => Some(beta),
+                    _ => None,
+                })
+                .unwrap_or(0.0);
+            cx.step(dt, line_pa, slip, faults.contains(&FaultKind::MotorStall));
             return;
         }
         for v in &mut self.valves {
@@ -1015,6 +1055,12 @@ impl Rig {
             HelicalGauge7 => self.helical.as_ref().map_or(0.0, |h| h.p7_pa),
             HelicalValve8 => self.helical.as_ref().map_or(0.0, |h| h.opening_pct),
             TemperatureTransmitter26 | HelicalTemperature10 => self.temperature_c,
+            ConcentricMotor1 => self.concentric.as_ref().map_or(0.0, |c| c.speed_rad_s),
+            ConcentricTorque2 => self.concentric.as_ref().map_or(0.0, |c| c.torque_n_m),
+            ConcentricGauge3 => self.concentric.as_ref().map_or(0.0, |c| c.p3_pa),
+            ConcentricGauge4 => self.concentric.as_ref().map_or(0.0, |c| c.p4_pa),
+            ConcentricFlowMeter5 => self.concentric.as_ref().map_or(0.0, |c| c.flow_m3_s),
+            ConcentricValve6 => self.concentric.as_ref().map_or(0.0, |c| c.opening_pct),
         }
     }
 
@@ -1083,6 +1129,16 @@ impl Rig {
             },
             ComponentKind::TemperatureTransmitter => Reading::Temperature {
                 temperature_c: clamp_to(&signal::TEMPERATURE, "temperature", measured),
+                sensor_fault,
+            },
+            // A drive that flags itself (`sensor_flagged` on CM1); a blocked
+            // rotor alone does not: the drive holds its current limit.
+            ComponentKind::MotorDrive => Reading::MotorSpeed {
+                speed_rad_s: clamp_to(&signal::MOTOR_FEEDBACK, "speed", measured),
+                drive_fault: sensor_fault,
+            },
+            ComponentKind::TorqueTransducer => Reading::Torque {
+                torque_n_m: clamp_to(&signal::TORQUE, "torque", measured),
                 sensor_fault,
             },
         }

@@ -21,6 +21,7 @@
 //! laws and their sources: [`crate::thermal`]. [`Scene::fluid`] is the fluid
 //! at the start temperature; [`Scene::fluid_at`] the fluid at a later time.
 
+use crate::concentric_rig::ConcentricSpec;
 use crate::fault::{Fault, FaultSpec};
 use crate::fluid::{Fluid, Rheology, Suspension, Thixotropy, Tube};
 use crate::helical::HelicalSpec;
@@ -400,6 +401,24 @@ impl InstrumentParams {
                 period_ms: 100,
                 ..base
             },
+            // An encoder on the motor shaft: a few 10⁻⁴ of the speed.
+            ComponentKind::MotorDrive => InstrumentParams {
+                noise_rel: 2e-4,
+                resolution: 1e-4,
+                period_ms: 100,
+                ..base
+            },
+            // A rotary strain-gauge transducer: 0.2 % of the reading and
+            // 2 µN·m of noise, a short lag.
+            ComponentKind::TorqueTransducer => InstrumentParams {
+                noise_std: 2e-6,
+                noise_rel: 2e-3,
+                resolution: 1e-7,
+                gain_error_std: 1e-3,
+                lag_s: 0.05,
+                period_ms: 100,
+                ..base
+            },
             // A Pt100 (IEC 60751 class A: ±(0.15 + 0.002 |t|) °C) in a
             // thermowell: seconds of lag, a few hundredths of noise.
             ComponentKind::TemperatureTransmitter => InstrumentParams {
@@ -459,6 +478,7 @@ struct SceneFile {
     #[serde(default)]
     rig: RigSpec,
     helical: Option<HelicalSpec>,
+    concentric: Option<ConcentricSpec>,
     #[serde(default)]
     line: LineSpec,
     #[serde(default)]
@@ -499,6 +519,8 @@ pub struct Scene {
     pub rig: RigSpec,
     /// A helical-channel rig instead of the Marsh rig (Fig. 2.9).
     pub helical: Option<HelicalSpec>,
+    /// A concentric-cylinder rig instead of the Marsh rig (Fig. 2.2/2.3).
+    pub concentric: Option<ConcentricSpec>,
     /// Main line.
     pub line: LineSpec,
     /// Operator settings for `rheod demo`.
@@ -781,6 +803,16 @@ impl Scene {
                 ));
             }
         }
+        if let Some(cx) = &file.concentric {
+            if file.helical.is_some() {
+                return Err(invalid(
+                    "[helical] and [concentric]: a scene's rig is one or the other".into(),
+                ));
+            }
+            if let Some(p) = cx.problems().into_iter().next() {
+                return Err(invalid(p));
+            }
+        }
         let mut instruments = BTreeMap::new();
         for c in Component::ALL {
             instruments.insert(c, InstrumentParams::default_for(c));
@@ -834,6 +866,7 @@ impl Scene {
             gas: file.gas,
             rig: file.rig,
             helical: file.helical,
+            concentric: file.concentric,
             line: file.line,
             station: file.station,
             instruments,

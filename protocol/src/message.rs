@@ -185,6 +185,20 @@ pub enum Reading {
         /// shorted element).
         sensor_fault: bool,
     },
+    /// Concentric motor drive CM1.
+    MotorSpeed {
+        /// Measured speed of the inner cylinder.
+        speed_rad_s: f64,
+        /// The drive reports its own fault (overload, blocked rotor).
+        drive_fault: bool,
+    },
+    /// Concentric torque transducer CT2.
+    Torque {
+        /// Torque on the inner cylinder's shaft.
+        torque_n_m: f64,
+        /// The transducer flags its own reading as bad.
+        sensor_fault: bool,
+    },
 }
 
 impl Reading {
@@ -201,6 +215,8 @@ impl Reading {
             Reading::Compressor { .. } => ComponentKind::Compressor,
             Reading::ThrottlePosition { .. } => ComponentKind::ThrottleValve,
             Reading::Temperature { .. } => ComponentKind::TemperatureTransmitter,
+            Reading::MotorSpeed { .. } => ComponentKind::MotorDrive,
+            Reading::Torque { .. } => ComponentKind::TorqueTransducer,
         }
     }
 }
@@ -220,10 +236,15 @@ pub enum Command {
         /// Run (true) or stop.
         run: bool,
     },
-    /// To helical control valve 8.
+    /// To helical control valve 8 and concentric CCV6.
     ThrottleSetpoint {
         /// Opening, 0–100 %.
         opening_pct: f64,
+    },
+    /// To concentric motor drive CM1.
+    MotorSpeed {
+        /// Speed setpoint of the inner cylinder (0 stops it).
+        speed_rad_s: f64,
     },
 }
 
@@ -234,6 +255,7 @@ impl Command {
             Command::ControlValveSetpoint { .. } => ComponentKind::ControlValve,
             Command::Compressor { .. } => ComponentKind::Compressor,
             Command::ThrottleSetpoint { .. } => ComponentKind::ThrottleValve,
+            Command::MotorSpeed { .. } => ComponentKind::MotorDrive,
         }
     }
 }
@@ -527,6 +549,14 @@ impl TryFrom<&CanFrame> for Message {
                         temperature_c: r.f("temperature")?,
                         sensor_fault: r.bit("sensor_fault")?,
                     },
+                    ComponentKind::MotorDrive => Reading::MotorSpeed {
+                        speed_rad_s: r.f("speed")?,
+                        drive_fault: r.bit("drive_fault")?,
+                    },
+                    ComponentKind::TorqueTransducer => Reading::Torque {
+                        torque_n_m: r.f("torque")?,
+                        sensor_fault: r.bit("sensor_fault")?,
+                    },
                 };
                 Ok(Message::Measurement { node, seq, reading })
             }
@@ -547,6 +577,9 @@ impl TryFrom<&CanFrame> for Message {
                     },
                     ComponentKind::ThrottleValve => Command::ThrottleSetpoint {
                         opening_pct: r.f("opening")?,
+                    },
+                    ComponentKind::MotorDrive => Command::MotorSpeed {
+                        speed_rad_s: r.f("speed")?,
                     },
                     _ => return Err(DecodeError::UnknownId(raw_id)),
                 };
@@ -673,6 +706,19 @@ impl Message {
                         w.f("temperature", temperature_c)?
                             .bit("sensor_fault", sensor_fault)?;
                     }
+                    Reading::MotorSpeed {
+                        speed_rad_s,
+                        drive_fault,
+                    } => {
+                        w.f("speed", speed_rad_s)?.bit("drive_fault", drive_fault)?;
+                    }
+                    Reading::Torque {
+                        torque_n_m,
+                        sensor_fault,
+                    } => {
+                        w.f("torque", torque_n_m)?
+                            .bit("sensor_fault", sensor_fault)?;
+                    }
                 }
                 Ok(w.frame(FUNCTION_TPDO1 + u16::from(node.id())))
             }
@@ -696,6 +742,9 @@ impl Message {
                     }
                     Command::ThrottleSetpoint { opening_pct } => {
                         w.f("opening", opening_pct)?;
+                    }
+                    Command::MotorSpeed { speed_rad_s } => {
+                        w.f("speed", speed_rad_s)?;
                     }
                 }
                 Ok(w.frame(FUNCTION_RPDO1 + u16::from(node.id())))

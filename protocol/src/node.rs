@@ -74,6 +74,22 @@ pub enum Component {
     /// Helical station temperature transmitter 10 at the inlet of channel 4,
     /// beside gauge 2 (node 20 + 10). Not a required instrument.
     HelicalTemperature10 = 30,
+    /// Concentric station (report Fig. 2.2/2.3) motor drive CM1: speed
+    /// setpoint in, speed feedback out (node 1 of the slot).
+    ConcentricMotor1 = 1,
+    /// Concentric station torque transducer CT2 on the inner cylinder's
+    /// shaft (node 2).
+    ConcentricTorque2 = 2,
+    /// Concentric station gauge CPG3 at the lower (inlet) tap of the gap
+    /// (node 15).
+    ConcentricGauge3 = 15,
+    /// Concentric station gauge CPG4 at the upper (outlet) tap (node 24).
+    ConcentricGauge4 = 24,
+    /// Concentric station flow meter CFM5, the axial flow (node 29).
+    ConcentricFlowMeter5 = 29,
+    /// Concentric station control valve CCV6 at the outlet: sets the axial
+    /// flow, shut for the speed sweep (node 31).
+    ConcentricValve6 = 31,
 }
 
 /// What sort of device a component is; decides its PDO layout.
@@ -97,15 +113,20 @@ pub enum ComponentKind {
     ControlValve,
     /// Compressor 12.
     Compressor,
-    /// Helical control valve 8: opening setpoint.
+    /// Helical control valve 8 and concentric CCV6: opening setpoint.
     ThrottleValve,
     /// Temperature transmitters TT26 and HTT10.
     TemperatureTransmitter,
+    /// Concentric motor drive CM1: speed setpoint and feedback.
+    MotorDrive,
+    /// Concentric torque transducer CT2.
+    TorqueTransducer,
 }
 
 impl Component {
-    /// Every component on the bus: the Marsh station's, then the helical one's.
-    pub const ALL: [Component; 25] = [
+    /// Every component on the bus: the Marsh station's, the helical one's,
+    /// then the concentric one's.
+    pub const ALL: [Component; 31] = [
         Component::GasMeter3,
         Component::ControlValve4,
         Component::Gauge5,
@@ -131,6 +152,25 @@ impl Component {
         Component::HelicalGauge7,
         Component::HelicalValve8,
         Component::HelicalTemperature10,
+        Component::ConcentricMotor1,
+        Component::ConcentricTorque2,
+        Component::ConcentricGauge3,
+        Component::ConcentricGauge4,
+        Component::ConcentricFlowMeter5,
+        Component::ConcentricValve6,
+    ];
+
+    /// The concentric-cylinder station's components (report Fig. 2.2/2.3),
+    /// on the six node ids the other two stations leave free in a slot (1,
+    /// 2, 15, 24, 29, 31). Every one is required; there is no id left for a
+    /// temperature transmitter.
+    pub const CONCENTRIC: [Component; 6] = [
+        Component::ConcentricMotor1,
+        Component::ConcentricTorque2,
+        Component::ConcentricGauge3,
+        Component::ConcentricGauge4,
+        Component::ConcentricFlowMeter5,
+        Component::ConcentricValve6,
     ];
 
     /// The helical-channel station's components (Fig. 2.9), node `20 + number`,
@@ -181,7 +221,9 @@ impl Component {
 
     /// The node number within a slot: the Fig. 2.1 number for the Marsh
     /// station, 20 + the Fig. 2.9 number for the helical station (26 and
-    /// 30 for the temperature transmitters, which the report lacks).
+    /// 30 for the temperature transmitters, which the report lacks), and
+    /// the free ids 1, 2, 15, 24, 29, 31 for the concentric station (its
+    /// tags CM1 … CCV6 number its own table, docs/concentric.md).
     pub fn number(self) -> u8 {
         self as u8
     }
@@ -210,6 +252,11 @@ impl Component {
             TemperatureTransmitter26 | HelicalTemperature10 => {
                 ComponentKind::TemperatureTransmitter
             }
+            ConcentricMotor1 => ComponentKind::MotorDrive,
+            ConcentricTorque2 => ComponentKind::TorqueTransducer,
+            ConcentricGauge3 | ConcentricGauge4 => ComponentKind::PressureGauge,
+            ConcentricFlowMeter5 => ComponentKind::FlowMeter,
+            ConcentricValve6 => ComponentKind::ThrottleValve,
         }
     }
 
@@ -242,6 +289,12 @@ impl Component {
             HelicalValve8 => "HCV8",
             TemperatureTransmitter26 => "TT26",
             HelicalTemperature10 => "HTT10",
+            ConcentricMotor1 => "CM1",
+            ConcentricTorque2 => "CT2",
+            ConcentricGauge3 => "CPG3",
+            ConcentricGauge4 => "CPG4",
+            ConcentricFlowMeter5 => "CFM5",
+            ConcentricValve6 => "CCV6",
         }
     }
 
@@ -253,6 +306,7 @@ impl Component {
                 | ComponentKind::ControlValve
                 | ComponentKind::Compressor
                 | ComponentKind::ThrottleValve
+                | ComponentKind::MotorDrive
         )
     }
 }

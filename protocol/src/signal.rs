@@ -194,7 +194,7 @@ pub const COMPRESSOR_STATUS: Layout = Layout {
     signals: &[flag("running", 0), flag("fault", 1), seq(8)],
 };
 
-/// Helical control valve 8: opening in 0.01 %.
+/// Helical control valve 8 and concentric CCV6: opening in 0.01 %.
 pub const THROTTLE_POSITION: Layout = Layout {
     name: "ThrottlePosition",
     function: FUNCTION_TPDO1,
@@ -208,6 +208,43 @@ pub const THROTTLE_SETPOINT: Layout = Layout {
     function: FUNCTION_RPDO1,
     dlc: 2,
     signals: &[sig("opening", 0, 16, false, 0.01, 0.0, 100.0, "%")],
+};
+
+/// Concentric motor drive CM1: the inner cylinder's speed in 10⁻⁵ rad/s
+/// (±200 rad/s, about ±1900 rpm), and the drive's own fault bit (overload,
+/// a blocked rotor).
+pub const MOTOR_FEEDBACK: Layout = Layout {
+    name: "MotorFeedback",
+    function: FUNCTION_TPDO1,
+    dlc: 6,
+    signals: &[
+        sig("speed", 0, 32, true, 1e-5, -200.0, 200.0, "rad/s"),
+        flag("drive_fault", 32),
+        seq(40),
+    ],
+};
+
+/// Speed setpoint to motor drive CM1, 10⁻⁵ rad/s, 0 … 200 rad/s (0 stops
+/// the motor: its safe state).
+pub const MOTOR_SETPOINT: Layout = Layout {
+    name: "MotorSetpoint",
+    function: FUNCTION_RPDO1,
+    dlc: 4,
+    signals: &[sig("speed", 0, 32, true, 1e-5, 0.0, 200.0, "rad/s")],
+};
+
+/// Concentric torque transducer CT2: torque on the inner shaft in 10⁻⁸ N·m
+/// (±20 N·m). The count is finer than the transducer: a thin mud's torque
+/// at the lowest speed is a few 10⁻⁴ N·m.
+pub const TORQUE: Layout = Layout {
+    name: "Torque",
+    function: FUNCTION_TPDO1,
+    dlc: 6,
+    signals: &[
+        sig("torque", 0, 32, true, 1e-8, -20.0, 20.0, "N.m"),
+        flag("sensor_fault", 32),
+        seq(40),
+    ],
 };
 
 /// Command to an on/off valve: 0 close, 1 open.
@@ -288,6 +325,8 @@ pub fn tpdo_layout(kind: ComponentKind) -> &'static Layout {
         ComponentKind::Compressor => &COMPRESSOR_STATUS,
         ComponentKind::ThrottleValve => &THROTTLE_POSITION,
         ComponentKind::TemperatureTransmitter => &TEMPERATURE,
+        ComponentKind::MotorDrive => &MOTOR_FEEDBACK,
+        ComponentKind::TorqueTransducer => &TORQUE,
     }
 }
 
@@ -298,6 +337,7 @@ pub fn rpdo_layout(kind: ComponentKind) -> Option<&'static Layout> {
         ComponentKind::ControlValve => Some(&CONTROL_VALVE_SETPOINT),
         ComponentKind::Compressor => Some(&COMPRESSOR_COMMAND),
         ComponentKind::ThrottleValve => Some(&THROTTLE_SETPOINT),
+        ComponentKind::MotorDrive => Some(&MOTOR_SETPOINT),
         _ => None,
     }
 }
@@ -397,7 +437,10 @@ impl Layout {
 }
 
 /// Every layout, for the DBC and its test.
-pub const ALL_LAYOUTS: [&Layout; 18] = [
+pub const ALL_LAYOUTS: [&Layout; 21] = [
+    &MOTOR_FEEDBACK,
+    &MOTOR_SETPOINT,
+    &TORQUE,
     &THROTTLE_POSITION,
     &THROTTLE_SETPOINT,
     &PRESSURE,

@@ -76,6 +76,14 @@ fn sample_messages() -> Vec<Message> {
                     temperature_c: -12.345,
                     sensor_fault: true,
                 },
+                ComponentKind::MotorDrive => Reading::MotorSpeed {
+                    speed_rad_s: -3.14159,
+                    drive_fault: true,
+                },
+                ComponentKind::TorqueTransducer => Reading::Torque {
+                    torque_n_m: 1.234_567e-3,
+                    sensor_fault: false,
+                },
             };
             v.push(Message::Measurement {
                 node,
@@ -91,6 +99,7 @@ fn sample_messages() -> Vec<Message> {
                 ComponentKind::ThrottleValve => {
                     Some(Command::ThrottleSetpoint { opening_pct: 61.0 })
                 }
+                ComponentKind::MotorDrive => Some(Command::MotorSpeed { speed_rad_s: 62.83 }),
                 _ => None,
             };
             if let Some(command) = command {
@@ -195,8 +204,9 @@ fn typed_errors_for_bad_frames() {
             ..
         })
     ));
-    // Unknown id: node 15 (the tank itself has no node), and an RPDO to a sensor.
-    for id in [0x18F, 0x208, 0x300] {
+    // Unknown id: node 32 (number 0 of slot 1 is no component), and an RPDO
+    // to a sensor.
+    for id in [0x1A0, 0x208, 0x300] {
         let f = CanFrame::new(CanId::Standard(id), &[0; 6]).unwrap();
         assert!(
             matches!(Message::try_from(&f), Err(DecodeError::UnknownId(_))),
@@ -502,4 +512,67 @@ fn dbc_signal_decoding_agrees_with_the_message_decoder() {
         assert_eq!(get("sensor_fault"), 1.0);
         assert_eq!(get("seq"), 3.0);
     }
+}
+
+/// Issue 18: the concentric station's six nodes sit on the ids the other
+/// two stations leave free, no two components share an id, and CM1 takes
+/// a speed setpoint to 10⁻⁵ rad/s while CT2 reads torque to 10⁻⁸ N·m.
+#[test]
+fn concentric_nodes_take_the_free_ids_and_carry_speed_and_torque() {
+    let ids: Vec<u8> = Component::CONCENTRIC.iter().map(|c| c.number()).collect();
+    assert_eq!(ids, [1, 2, 15, 24, 29, 31]);
+    let mut all: Vec<u8> = Component::ALL.iter().map(|c| c.number()).collect();
+    all.sort_unstable();
+    all.dedup();
+    assert_eq!(
+        all.len(),
+        Component::ALL.len(),
+        "two components share an id"
+    );
+    let tags: Vec<&str> = Component::CONCENTRIC.iter().map(|c| c.tag()).collect();
+    assert_eq!(tags, ["CM1", "CT2", "CPG3", "CPG4", "CFM5", "CCV6"]);
+    assert!(Component::ConcentricMotor1.is_actuator());
+    assert!(Component::ConcentricValve6.is_actuator());
+    assert!(!Component::ConcentricTorque2.is_actuator());
+    let slot2 = StationSlot::new(2).unwrap();
+    let node = Node::new(slot2, Component::ConcentricMotor1);
+    let cmd = Message::Command {
+        node,
+        command: Command::MotorSpeed {
+            speed_rad_s: 12.345_67,
+        },
+    };
+    let f = cmd.encode().unwrap();
+    assert_eq!(f.id(), CanId::Standard(0x200 + 65));
+    let Message::Command {
+        command: Command::MotorSpeed { speed_rad_s },
+        ..
+    } = Message::try_from(&f).unwrap()
+    else {
+        panic!("not a motor command");
+    };
+    assert!((speed_rad_s - 12.345_67).abs() < 6e-6);
+    // A negative speed setpoint is refused at the encoder: the station
+    // never turns the cylinder backwards.
+    let back = Message::Command {
+        node,
+        command: Command::MotorSpeed { speed_rad_s: -1.0 },
+    };
+    assert!(back.encode().is_err());
+    let t = Message::Measurement {
+        node: Node::new(slot2, Component::ConcentricTorque2),
+        seq: 7,
+        reading: Reading::Torque {
+            torque_n_m: 3.2e-4,
+            sensor_fault: false,
+        },
+    };
+    let Message::Measurement {
+        reading: Reading::Torque { torque_n_m, .. },
+        ..
+    } = Message::try_from(&t.encode().unwrap()).unwrap()
+    else {
+        panic!("not a torque reading");
+    };
+    assert!((torque_n_m - 3.2e-4).abs() < 1e-8);
 }

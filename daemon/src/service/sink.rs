@@ -446,6 +446,14 @@ fn reading_value(r: &Reading) -> (f64, &'static str, bool) {
             temperature_c,
             sensor_fault,
         } => (temperature_c, "degC", sensor_fault),
+        Reading::MotorSpeed {
+            speed_rad_s,
+            drive_fault,
+        } => (speed_rad_s, "rad/s", drive_fault),
+        Reading::Torque {
+            torque_n_m,
+            sensor_fault,
+        } => (torque_n_m, "N.m", sensor_fault),
     }
 }
 
