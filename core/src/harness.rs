@@ -4,10 +4,11 @@
 //! second, the same every run for the same scene and seed. The bus can be
 //! recorded as a candump log.
 
+use crate::concentric::ConcentricConfig;
 use crate::config::{ConfigError, StationConfig};
 use crate::helical::HelicalConfig;
 use crate::multi::StationSet;
-use crate::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
+use crate::record::{ConcentricRecord, CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
 use crate::station::{OperatorCommand, Output};
 use device_sim::fluid::{Fluid, Rheology};
 use device_sim::{Plant, Scene};
@@ -27,6 +28,8 @@ pub enum Event {
     Record(Box<CycleRecord>),
     /// A helical interval record.
     Interval(Box<IntervalRecord>),
+    /// A concentric interval record.
+    Concentric(Box<ConcentricRecord>),
     /// A fault record.
     Fault(FaultRecord),
     /// A phase change.
@@ -177,6 +180,7 @@ impl Harness {
                 }
                 Output::Record(r) => self.events.push(Event::Record(r)),
                 Output::Interval(r) => self.events.push(Event::Interval(r)),
+                Output::Concentric(r) => self.events.push(Event::Concentric(r)),
                 Output::Fault(f) => self.events.push(Event::Fault(f)),
                 Output::Phase(p) => self.events.push(Event::Phase(p)),
             }
@@ -292,6 +296,20 @@ impl Harness {
             .collect()
     }
 
+    /// Concentric interval records so far.
+    pub fn concentric_intervals(&self) -> Vec<&ConcentricRecord> {
+        self.events
+            .iter()
+            .filter_map(|e| {
+                if let Event::Concentric(r) = e {
+                    Some(&**r)
+                } else {
+                    None
+                }
+            })
+            .collect()
+    }
+
     /// Fault records so far.
     pub fn faults(&self) -> Vec<&FaultRecord> {
         self.events
@@ -393,6 +411,34 @@ pub fn helical_config_for(scene: &Scene, slot: u8) -> HelicalConfig {
         } else {
             scene.station.sweep_openings_pct.clone()
         },
+        density_kg_m3: scene.fluid.density_kg_m3,
+        ..d
+    }
+}
+
+/// The station configuration for the concentric rig of `scene`, in slot
+/// `slot`: its geometry as built, the scene's sweeps when it names them.
+pub fn concentric_config_for(scene: &Scene, slot: u8) -> ConcentricConfig {
+    let d = ConcentricConfig::default();
+    let Some(cx) = &scene.concentric else {
+        return d;
+    };
+    let or = |v: &Vec<f64>, dflt: &Vec<f64>| {
+        if v.is_empty() {
+            dflt.clone()
+        } else {
+            v.clone()
+        }
+    };
+    ConcentricConfig {
+        name: format!("concentric-{}", slot + 1),
+        slot,
+        inner_radius_m: cx.inner_radius_m,
+        outer_radius_m: cx.outer_radius_m,
+        torque_length_m: cx.torque_length_m,
+        tap_length_m: cx.tap_length_m,
+        speeds_rad_s: or(&scene.station.speeds_rad_s, &d.speeds_rad_s),
+        flow_openings_pct: or(&scene.station.flow_openings_pct, &d.flow_openings_pct),
         density_kg_m3: scene.fluid.density_kg_m3,
         ..d
     }

@@ -9,6 +9,7 @@
 //!   machine: readings in through `handle_*`, frames, records and the next
 //!   deadline out through `poll_*`; time is an argument, never read;
 //! - [`helical`]: the helical-channel station core (Fig. 2.9);
+//! - [`concentric`]: the concentric-cylinder station core (Fig. 2.2/2.3);
 //! - [`multi`]: several stations on one bus or several, routed by (bus,
 //!   slot);
 //! - [`rheology`], [`tube_fit`], [`step_plan`], [`steady`], [`stats`],
@@ -31,6 +32,7 @@
 //! proof; the shells that do I/O are in `rheod` and `rheo-transport`.
 
 pub mod calibration;
+pub mod concentric;
 pub mod config;
 pub mod couette;
 pub mod couette_fit;

@@ -7,6 +7,7 @@
 //! what one kind alone has (a calibration, a yield-stress table) looks at
 //! the kind.
 
+use crate::concentric::ConcentricStation;
 use crate::config::{ConfigError, StationConfig};
 use crate::helical::HelicalStation;
 use crate::record::PhaseName;
@@ -22,6 +23,8 @@ pub enum AnyStation {
     Marsh(Box<Station>),
     /// Helical-channel station (Fig. 2.9).
     Helical(Box<HelicalStation>),
+    /// Concentric-cylinder station (Fig. 2.2/2.3).
+    Concentric(Box<ConcentricStation>),
 }
 
 impl AnyStation {
@@ -30,6 +33,7 @@ impl AnyStation {
         match self {
             AnyStation::Marsh(s) => s.as_ref(),
             AnyStation::Helical(s) => s.as_ref(),
+            AnyStation::Concentric(s) => s.as_ref(),
         }
     }
 
@@ -38,6 +42,7 @@ impl AnyStation {
         match self {
             AnyStation::Marsh(s) => s.as_mut(),
             AnyStation::Helical(s) => s.as_mut(),
+            AnyStation::Concentric(s) => s.as_mut(),
         }
     }
 
@@ -214,6 +219,9 @@ impl StationSet {
             }
             Some(AnyStation::Helical(_)) => Err(format!(
                 "station {name:?} is a helical-channel station: calibration is for the Marsh tube"
+            )),
+            Some(AnyStation::Concentric(_)) => Err(format!(
+                "station {name:?} is a concentric-cylinder station: calibration is for the Marsh tube"
             )),
             None => Err(format!("no station {name:?}")),
         }

@@ -29,6 +29,13 @@ pub enum PhaseName {
     /// Emptying a tank found full at rest (pressurise and return, nothing
     /// measured); the cycle follows.
     Drain,
+    /// Concentric station: motor CM1 stopped and valve CCV6 shut, the
+    /// torque's zero and the static head between the taps read.
+    Zero,
+    /// Concentric station: CCV6 shut, CM1 stepping through its speeds.
+    SpeedSweep,
+    /// Concentric station: CM1 stopped, CCV6 stepping through its openings.
+    FlowSweep,
 }
 
 impl PhaseName {
@@ -46,6 +53,9 @@ impl PhaseName {
             PhaseName::Vent => "vent",
             PhaseName::Sweep => "sweep",
             PhaseName::Drain => "drain",
+            PhaseName::Zero => "zero",
+            PhaseName::SpeedSweep => "speed_sweep",
+            PhaseName::FlowSweep => "flow_sweep",
         }
     }
 }
@@ -416,6 +426,22 @@ pub enum Interlock {
         /// `down` or `bus_off`.
         state: &'static str,
     },
+    /// Concentric torque transducer CT2 above its limit (the mud set, a
+    /// foreign body in the gap, a transducer gone wrong).
+    OverTorque {
+        /// Torque read, N·m.
+        torque_n_m: f64,
+        /// The limit, N·m.
+        limit_n_m: f64,
+    },
+    /// Concentric motor CM1 runs below its setpoint past the ramp
+    /// allowance (a blocked rotor, a drive at its current limit).
+    MotorStall {
+        /// Speed commanded, rad/s.
+        commanded_rad_s: f64,
+        /// Speed reported, rad/s.
+        reported_rad_s: f64,
+    },
     /// A phase took longer than its timeout.
     PhaseTimeout {
         /// The phase.
@@ -460,6 +486,10 @@ pub enum InterlockKind {
     BusLost,
     /// [`Interlock::PhaseTimeout`].
     PhaseTimeout,
+    /// [`Interlock::OverTorque`].
+    OverTorque,
+    /// [`Interlock::MotorStall`].
+    MotorStall,
 }
 
 impl InterlockKind {
@@ -481,6 +511,8 @@ impl InterlockKind {
             InterlockKind::ChannelOverpressure => "channel_overpressure",
             InterlockKind::BusLost => "bus_lost",
             InterlockKind::PhaseTimeout => "phase_timeout",
+            InterlockKind::OverTorque => "over_torque",
+            InterlockKind::MotorStall => "motor_stall",
         }
     }
 }
@@ -510,6 +542,8 @@ impl Interlock {
             Interlock::ChannelOverpressure { .. } => InterlockKind::ChannelOverpressure,
             Interlock::BusLost { .. } => InterlockKind::BusLost,
             Interlock::PhaseTimeout { .. } => InterlockKind::PhaseTimeout,
+            Interlock::OverTorque { .. } => InterlockKind::OverTorque,
+            Interlock::MotorStall { .. } => InterlockKind::MotorStall,
         }
     }
 
@@ -711,6 +745,131 @@ pub struct IntervalRecord {
     pub temperature_std_c: Option<f64>,
 }
 
+/// One point of a concentric station's speed sweep (CCV6 shut): means over
+/// a steady window.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ConcentricTorquePoint {
+    /// CM1's mean speed, rad/s.
+    pub speed_rad_s: f64,
+    /// Its standard error, rad/s.
+    pub speed_sem_rad_s: f64,
+    /// CT2's mean torque less the interval's zero, N·m.
+    pub torque_n_m: f64,
+    /// Its standard error (the zero's included), N·m.
+    pub torque_sem_n_m: f64,
+    /// The axial gradient while it was taken (0 with CCV6 shut, within
+    /// the gauges' noise), Pa/m.
+    pub gradient_pa_m: f64,
+}
+
+/// One point of a concentric station's flow sweep (CM1 stopped).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ConcentricAxialPoint {
+    /// CCV6's opening.
+    pub opening_pct: f64,
+    /// `G = ((p3 − p4) − head)/L_taps`: the frictional gradient, the static
+    /// head read at the interval's zero taken off, Pa/m.
+    pub gradient_pa_m: f64,
+    /// Its standard error, Pa/m.
+    pub gradient_sem_pa_m: f64,
+    /// CFM5's mean flow, m³/s.
+    pub flow_m3_s: f64,
+    /// Its standard error, m³/s.
+    pub flow_sem_m3_s: f64,
+    /// CM1's mean speed while it was taken, rad/s.
+    pub speed_rad_s: f64,
+}
+
+/// One flow curve of a concentric interval: from the torques, from the
+/// axial points, or from both at once.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ConcentricFit {
+    /// The law chosen.
+    pub model: crate::tube_fit::Model,
+    /// `τy` (0 for laws without one), Pa.
+    pub yield_stress_pa: f64,
+    /// Its standard uncertainty (laws with a yield stress), Pa.
+    pub yield_stress_std_pa: Option<f64>,
+    /// `K`, Pa·sⁿ.
+    pub consistency_k_pa_sn: f64,
+    /// Its standard uncertainty, Pa·sⁿ.
+    pub consistency_k_std_pa_sn: Option<f64>,
+    /// `n` (1 for Newtonian and Bingham).
+    pub flow_behaviour_n: f64,
+    /// Its standard uncertainty (laws with a free `n`).
+    pub flow_behaviour_n_std: Option<f64>,
+    /// The law's viscosity at the reference shear rate, Pa·s; none when
+    /// its σ is not finite.
+    pub viscosity_pa_s: Option<f64>,
+    /// Its standard uncertainty, Pa·s.
+    pub viscosity_std_pa_s: Option<f64>,
+    /// Points fitted.
+    pub points_used: usize,
+    /// Points left out (vortices, turbulence, coupling, bad values).
+    pub points_dropped: usize,
+    /// Shear rates the points covered, 1/s.
+    pub shear_rate_range_1_s: (f64, f64),
+    /// The χ² test says the law misfits (its σ include the misfit).
+    pub misfit: bool,
+    /// The decoupled relations' error bound, relative (0 with one flow at
+    /// a time).
+    pub coupling_bound: f64,
+}
+
+/// The measurement of one concentric-station interval (report eqs
+/// 2.9/2.10): a flow curve from the torques, one from the axial points,
+/// their agreement and, when they agree, the combined value.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ConcentricRecord {
+    /// Station name.
+    pub station: String,
+    /// Interval number, from 1.
+    pub interval: u64,
+    /// Start (station clock, s).
+    pub started_s: f64,
+    /// End (s).
+    pub finished_s: f64,
+    /// CT2's zero with CM1 stopped, N·m (taken off every torque point).
+    pub torque_zero_n_m: Option<f64>,
+    /// `p3 − p4` at rest with CCV6 shut: the static head between the taps
+    /// (taken off every axial point), Pa.
+    pub head_zero_pa: Option<f64>,
+    /// The speed sweep's points.
+    pub torque_points: Vec<ConcentricTorquePoint>,
+    /// The flow sweep's points.
+    pub axial_points: Vec<ConcentricAxialPoint>,
+    /// The flow curve from the torques.
+    pub torque_fit: Option<ConcentricFit>,
+    /// The flow curve from the axial points.
+    pub axial_fit: Option<ConcentricFit>,
+    /// `χ²` of the two flow curves' difference at the rates both measured.
+    pub agreement_chi2: Option<f64>,
+    /// Its degrees of freedom (the rates compared).
+    pub agreement_dof: Option<usize>,
+    /// Its p-value: the two agree at 1 % or more.
+    pub agreement_p_value: Option<f64>,
+    /// The combined flow curve (both sweeps' points under one law), only
+    /// when the two agree.
+    pub combined_fit: Option<ConcentricFit>,
+    /// The combined law's viscosity at the reference shear rate, Pa·s; none
+    /// when the two disagree (`methods_disagree`) or one is missing
+    /// (`methods_unchecked`: then the one side's value is in its fit, not
+    /// here).
+    pub viscosity_pa_s: Option<f64>,
+    /// Its standard uncertainty, Pa·s.
+    pub viscosity_std_pa_s: Option<f64>,
+    /// The reference shear rate, 1/s.
+    pub reference_shear_rate_1_s: f64,
+    /// Fit flags (`methods_disagree`, `methods_unchecked`,
+    /// `taylor_vortices`, `turbulent`, …), `step_not_steady` when a step
+    /// never settled, `frames_lost`.
+    pub flags: Vec<Flag>,
+    /// Why there is no measurement, if there is none.
+    pub error: Option<String>,
+    /// Frames detected lost during the interval.
+    pub lost_frames: u64,
+}
+
 #[cfg(test)]
 mod interlock_kind_tests {
     use super::*;
@@ -743,7 +902,8 @@ mod phase_name_tests {
     fn the_label_is_the_records_name() {
         use PhaseName::*;
         for p in [
-            Idle, Faulted, Rest, Fill, Weigh, Pressurise, Return, Vent, Sweep, Drain,
+            Idle, Faulted, Rest, Fill, Weigh, Pressurise, Return, Vent, Sweep, Drain, Zero,
+            SpeedSweep, FlowSweep,
         ] {
             assert_eq!(serde_json::to_value(p).unwrap(), p.as_str(), "{p:?}");
         }

@@ -7,8 +7,11 @@
 
 use crate::run::RecordLine;
 use device_sim::Scene;
+use rheo_core::concentric::ConcentricStation;
 use rheo_core::config::StationConfig;
-use rheo_core::harness::{helical_config_for, helical_truth, station_config_for, truth};
+use rheo_core::harness::{
+    concentric_config_for, helical_config_for, helical_truth, station_config_for, truth,
+};
 use rheo_core::harness::{Event, Harness};
 use rheo_core::helical::HelicalStation;
 use rheo_core::multi::AnyStation;
@@ -171,6 +174,9 @@ pub enum DemoError {
     /// The helical station could not be built.
     #[error(transparent)]
     Helical(#[from] rheo_core::helical::HelicalError),
+    /// The concentric station could not be built.
+    #[error(transparent)]
+    Concentric(#[from] rheo_core::concentric::ConcentricError),
     /// A station faulted and could not finish its cycles.
     #[error("station faulted: {0}")]
     Faulted(String),
@@ -206,6 +212,17 @@ pub fn safe_state_after_ms(
         .map(|o| ((trip_s - o) * 1e3).max(0.0))
 }
 
+/// The fluid the rig of station `name` holds now.
+fn slot_fluid(h: &Harness, name: &str) -> Option<device_sim::fluid::Fluid> {
+    let slot = h
+        .stations
+        .stations()
+        .iter()
+        .find(|s| s.name() == name)
+        .map(|s| s.slot())?;
+    h.plant.fluid(slot).copied()
+}
+
 /// When every scheduled fault of the scene has ended; `None` if one never
 /// does (or there are none).
 pub fn faults_clear_at(plant: &device_sim::Plant) -> Option<Duration> {
@@ -239,7 +256,16 @@ pub fn run_in(
         scene.seed = seed;
     }
     let reference = StationConfig::default().reference_shear_rate_1_s;
-    let stations = if scene.helical.is_some() {
+    let stations = if scene.concentric.is_some() {
+        (0..opts.stations)
+            .map(|s| {
+                let mut cfg = concentric_config_for(&scene, s);
+                cfg.start_delay_s = f64::from(s) * opts.stagger_s;
+                ConcentricStation::new(cfg, Duration::ZERO)
+                    .map(|st| AnyStation::Concentric(Box::new(st)))
+            })
+            .collect::<Result<Vec<_>, _>>()?
+    } else if scene.helical.is_some() {
         (0..opts.stations)
             .map(|s| {
                 let mut cfg = helical_config_for(&scene, s);
@@ -376,6 +402,18 @@ pub fn run_in(
                                 .map_or(scene.fluid, |t_c| h.plant.fluid_at_temperature(t_c)),
                             reference,
                         )),
+                    };
+                    write_line(out, &line)?;
+                    done += 1;
+                }
+                Event::Concentric(r) => {
+                    // The mud the gap held: the scene's at the flowline
+                    // temperature of the interval's end.
+                    let fluid = slot_fluid(&h, &r.station).unwrap_or(scene.fluid);
+                    let line = RecordLine {
+                        record: "concentric",
+                        body: &**r,
+                        truth: Some(truth(&fluid, r.reference_shear_rate_1_s)),
                     };
                     write_line(out, &line)?;
                     done += 1;

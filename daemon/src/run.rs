@@ -26,7 +26,7 @@ use crate::config::RunConfigError;
 pub use crate::config::{RunConfig, RunConfigExt};
 use protocol::Message;
 use rheo_core::multi::{BusId, StationSet};
-use rheo_core::record::{CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
+use rheo_core::record::{ConcentricRecord, CycleRecord, FaultRecord, IntervalRecord, PhaseChange};
 use rheo_core::station::{OperatorCommand, Output};
 use serde::Serialize;
 use std::future::Future;
@@ -325,6 +325,8 @@ pub enum LoopEvent<'a> {
     Cycle(&'a CycleRecord),
     /// A helical interval's measurement.
     Interval(&'a IntervalRecord),
+    /// A concentric interval's measurement.
+    Concentric(&'a ConcentricRecord),
     /// A station went to its safe state.
     Fault(&'a FaultRecord),
     /// A station changed phase.
@@ -562,6 +564,7 @@ pub fn render_line(ev: LoopEvent<'_>, id: Option<i64>) -> serde_json::Result<Str
         ),
         LoopEvent::Cycle(r) => record("cycle", id, r),
         LoopEvent::Interval(r) => record("interval", id, r),
+        LoopEvent::Concentric(r) => record("concentric", id, r),
         LoopEvent::Fault(f) => event("fault", f.at_s, id, f),
         LoopEvent::Phase { t_s, change } => event("phase", t_s, id, change),
         LoopEvent::Control {
@@ -1142,6 +1145,10 @@ async fn drain<T: Transport>(
             Output::Interval(r) => {
                 summary.records += 1;
                 sink.emit(LoopEvent::Interval(&r))?;
+            }
+            Output::Concentric(r) => {
+                summary.records += 1;
+                sink.emit(LoopEvent::Concentric(&r))?;
             }
             Output::Fault(f) => {
                 summary.faults += 1;

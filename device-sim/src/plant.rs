@@ -343,6 +343,14 @@ impl Plant {
             .and_then(|r| r.helical.as_deref())
     }
 
+    /// True state of the concentric rig of `slot`, if it is one.
+    pub fn concentric(&self, slot: StationSlot) -> Option<&ConcentricRig> {
+        self.rigs
+            .iter()
+            .find(|r| r.slot == slot)
+            .and_then(|r| r.concentric.as_deref())
+    }
+
     /// True state of the rig of `slot`.
     pub fn snapshot(&self, slot: StationSlot) -> Option<RigSnapshot> {
         let r = self.rigs.iter().find(|r| r.slot == slot)?;

@@ -284,6 +284,10 @@ pub struct StationHint {
     pub fill_finish_pa: Option<f64>,
     /// Helical station: control valve 8 openings of the flow sweep.
     pub sweep_openings_pct: Vec<f64>,
+    /// Concentric station: CM1's speeds of the speed sweep, rad/s.
+    pub speeds_rad_s: Vec<f64>,
+    /// Concentric station: CCV6's openings of the flow sweep, %.
+    pub flow_openings_pct: Vec<f64>,
     /// The tube diameter the operator believes (the station's nominal
     /// value); `[rig] tube_diameter_m` (the truth) when absent.
     pub tube_diameter_m: Option<f64>,

@@ -77,7 +77,7 @@ fn sample_messages() -> Vec<Message> {
                     sensor_fault: true,
                 },
                 ComponentKind::MotorDrive => Reading::MotorSpeed {
-                    speed_rad_s: -3.14159,
+                    speed_rad_s: -12.345_67,
                     drive_fault: true,
                 },
                 ComponentKind::TorqueTransducer => Reading::Torque {

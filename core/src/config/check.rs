@@ -48,7 +48,7 @@ pub fn check(text: &str) -> Result<RunConfig, Vec<Problem>> {
     if text.trim().is_empty() {
         return Err(vec![Problem {
             key: "interface".into(),
-            reason: "the file is empty: it needs at least `interface = \"can0\"` and a [[marsh]] or [[helical]] table".into(),
+            reason: "the file is empty: it needs at least `interface = \"can0\"` and a [[marsh]], [[helical]] or [[concentric]] table".into(),
         }]);
     }
     let mut doc: toml::Table = match toml::from_str(text) {
@@ -169,7 +169,10 @@ fn key_path(segments: &[Segment]) -> String {
 fn station_of(key: &str) -> Option<String> {
     let end = key.find(']')?;
     let station = &key[..=end];
-    (station.starts_with("marsh[") || station.starts_with("helical[")).then(|| station.to_string())
+    (station.starts_with("marsh[")
+        || station.starts_with("helical[")
+        || station.starts_with("concentric["))
+    .then(|| station.to_string())
 }
 
 /// Take out of `doc` the value at `path` (a whole array for one of its
@@ -239,10 +242,10 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
     if let Some(why) = interface_problem(&cfg.interface) {
         p("interface".into(), why);
     }
-    if cfg.marsh.is_empty() && cfg.helical.is_empty() {
+    if cfg.marsh.is_empty() && cfg.helical.is_empty() && cfg.concentric.is_empty() {
         p(
             "marsh".into(),
-            "no station: add a [[marsh]] or [[helical]] table".into(),
+            "no station: add a [[marsh]], [[helical]] or [[concentric]] table".into(),
         );
     }
     // A slot is a range of node ids on one bus: unique per interface.
@@ -302,6 +305,17 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
             }
         }
         seen(h.interface.as_deref(), h.slot, &h.name, at, &mut p);
+    }
+    for (i, c) in cfg.concentric.iter().enumerate() {
+        let at = format!("concentric[{i}]");
+        if skipped.contains(&at) {
+            continue;
+        }
+        for e in c.problems() {
+            let crate::concentric::ConcentricError::Config { field, reason } = e;
+            p(format!("{at}.{field}"), reason);
+        }
+        seen(c.interface.as_deref(), c.slot, &c.name, at, &mut p);
     }
     if let Some(a) = cfg.http.bind.filter(|a| !a.ip().is_loopback()) {
         tracing::warn!(bind = %a, "HTTP is not on loopback");

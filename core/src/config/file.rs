@@ -8,6 +8,7 @@
 //! `config` module.
 
 use super::station::{ConfigError, StationConfig};
+use crate::concentric::{ConcentricConfig, ConcentricError, ConcentricStation};
 use crate::export::wits::WitsConfig;
 use crate::helical::{HelicalConfig, HelicalError, HelicalStation};
 use crate::multi::{AnyStation, BusId, StationSet};
@@ -44,6 +45,9 @@ pub struct RunConfig {
     /// Helical-channel stations.
     #[serde(default)]
     pub helical: Vec<HelicalConfig>,
+    /// Concentric-cylinder stations.
+    #[serde(default)]
+    pub concentric: Vec<ConcentricConfig>,
     /// Where the record store lives (default `/var/lib/rheod`, or systemd's
     /// `$STATE_DIRECTORY` when set: [`RunConfig::data_dir_or`]).
     #[serde(default)]
@@ -106,6 +110,14 @@ pub enum RunConfigError {
         /// Why.
         source: HelicalError,
     },
+    /// A concentric station's config cannot work.
+    #[error("concentric station {index}: {source}")]
+    Concentric {
+        /// Position in the file (from 0).
+        index: usize,
+        /// Why.
+        source: ConcentricError,
+    },
     /// No station, or two on one slot.
     #[error("stations: {0}")]
     Stations(String),
@@ -159,11 +171,16 @@ impl RunConfig {
                 .map_err(|source| RunConfigError::Helical { index, source })?;
             all.push((bus_of(&h.interface), AnyStation::Helical(Box::new(s))));
         }
+        for (index, c) in self.concentric.iter().enumerate() {
+            let s = ConcentricStation::new(c.clone(), now)
+                .map_err(|source| RunConfigError::Concentric { index, source })?;
+            all.push((bus_of(&c.interface), AnyStation::Concentric(Box::new(s))));
+        }
         StationSet::on_buses(all).map_err(|e| RunConfigError::Stations(e.reason))
     }
 
     /// The CAN interfaces the stations are on, each once, in the order of
-    /// the stations (Marsh, then helical) that first name them: a
+    /// the stations (Marsh, helical, then concentric) that first name them: a
     /// station's own `interface`, else the file's. An interface no station
     /// is on is not opened. Bus `k` of the [`StationSet`] that
     /// [`RunConfig::stations`] builds is the `k`-th.
@@ -173,7 +190,8 @@ impl RunConfig {
             .marsh
             .iter()
             .map(|m| &m.interface)
-            .chain(self.helical.iter().map(|h| &h.interface));
+            .chain(self.helical.iter().map(|h| &h.interface))
+            .chain(self.concentric.iter().map(|c| &c.interface));
         for i in own {
             let name = i.as_deref().unwrap_or(&self.interface);
             if !out.iter().any(|o| o == name) {

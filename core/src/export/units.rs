@@ -21,7 +21,7 @@
 //! as [`MudReport::configured_density_kg_m3`], which `/metrics` and WITS0
 //! never send as a measurement.
 
-use crate::record::{CycleRecord, IntervalRecord};
+use crate::record::{ConcentricRecord, CycleRecord, IntervalRecord};
 use crate::tube_fit::Model;
 use serde::Serialize;
 
@@ -290,6 +290,26 @@ impl MudReport {
         }
     }
 
+    /// From a concentric interval: the combined law and its viscosity at
+    /// the reference rate, read inside the shear range both sweeps spanned.
+    /// Nothing when the two methods disagree or one is missing (the record
+    /// keeps each side's fit; the rig's feeds carry only the checked
+    /// value). The station measures no density.
+    pub fn from_concentric(r: &ConcentricRecord) -> MudReport {
+        let law = r.combined_fit.as_ref().map(|f| Law {
+            model: Some(f.model),
+            yield_stress_pa: f.yield_stress_pa,
+            k_pa_sn: f.consistency_k_pa_sn,
+            n: f.flow_behaviour_n,
+            range_1_s: Some(f.shear_rate_range_1_s),
+        });
+        report(
+            None,
+            r.viscosity_pa_s.map(|v| (v, r.reference_shear_rate_1_s)),
+            law,
+        )
+    }
+
     /// From a stored measurement line (`cycle` or `interval`), as
     /// [`MudReport::from_cycle`] and [`MudReport::from_interval`] read the
     /// records: the last values after a restart; `configured_density_kg_m3`
@@ -326,6 +346,22 @@ impl MudReport {
                         law,
                     )
                 })
+            }
+            "concentric" => {
+                let c = &v["combined_fit"];
+                let g = |k: &str| c[k].as_f64();
+                let law = g("consistency_k_pa_sn")
+                    .zip(g("flow_behaviour_n"))
+                    .map(|(k, n)| Law {
+                        model: serde_json::from_value::<Model>(c["model"].clone()).ok(),
+                        yield_stress_pa: g("yield_stress_pa").unwrap_or(0.0),
+                        k_pa_sn: k,
+                        n,
+                        range_1_s: c["shear_rate_range_1_s"][0]
+                            .as_f64()
+                            .zip(c["shear_rate_range_1_s"][1].as_f64()),
+                    });
+                Some(report(None, f("viscosity_pa_s").map(|m| (m, rate)), law))
             }
             "interval" => Some(MudReport {
                 configured_density_kg_m3,

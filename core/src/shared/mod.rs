@@ -23,7 +23,9 @@ pub(crate) use link::{Link, Nodes};
 pub(crate) use rearm::RearmPolicy;
 pub use rearm::REARM_AFTER_MAX_S;
 
-use crate::record::{CycleRecord, FaultRecord, Interlock, IntervalRecord, PhaseChange, PhaseName};
+use crate::record::{
+    ConcentricRecord, CycleRecord, FaultRecord, Interlock, IntervalRecord, PhaseChange, PhaseName,
+};
 use protocol::{CanFrame, Message, StationSlot};
 use std::time::Duration;
 
@@ -47,6 +49,8 @@ pub enum Output {
     Record(Box<CycleRecord>),
     /// A finished helical-station interval.
     Interval(Box<IntervalRecord>),
+    /// A finished concentric-station interval.
+    Concentric(Box<ConcentricRecord>),
     /// An interlock tripped.
     Fault(FaultRecord),
     /// The phase changed.

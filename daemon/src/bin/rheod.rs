@@ -321,6 +321,9 @@ const DEMO_MARSH_SCENE: &str = "quick-oil";
 /// See [`DEMO_MARSH_SCENE`].
 #[cfg(feature = "sim")]
 const DEMO_HELICAL_SCENE: &str = "quick-helical";
+/// The rig a concentric station of a `--config` file runs on in the demo.
+#[cfg(feature = "sim")]
+const DEMO_CONCENTRIC_SCENE: &str = "concentric-oil";
 
 /// `rheod demo --http ADDR`: the service — the same loop, store and
 /// endpoints as `rheod run` — against the simulated rig on an in-process bus.
@@ -460,11 +463,16 @@ fn service_demo(a: &cli::DemoArgs, http: &str) -> Result<(), String> {
             interfaces.iter().map(|_| transport::MemoryBus::new()).collect();
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         let mut plants = Vec::new();
+        // A concentric station in a --config file runs on the concentric
+        // oil rig (the demo's built-in config has none).
+        let concentric_scene =
+            demo::load_scene(DEMO_CONCENTRIC_SCENE).map_err(|e| e.to_string())?;
         for (s, b) in set.stations().iter().zip(set.buses()) {
             let bus = &memory[b.index()];
             let scene = match s {
                 rheo_core::multi::AnyStation::Marsh(_) => &marsh_scene,
                 rheo_core::multi::AnyStation::Helical(_) => &helical_scene,
+                rheo_core::multi::AnyStation::Concentric(_) => &concentric_scene,
             };
             // The simulated rig's own physics (its own duct solver for a
             // helical rig) is built here, before the stations start: the

@@ -832,7 +832,7 @@ struct MeasurementsQuery {
 /// walk sees each stored measurement once.
 fn page_of(q: &MeasurementsQuery, limit: usize) -> store::Page<'_> {
     store::Page {
-        kinds: &["cycle", "interval"],
+        kinds: store::MEASUREMENT_KINDS,
         station: q.station.as_deref(),
         since_unix_s: q.since,
         after_id: q.after_id,

@@ -184,7 +184,7 @@ fn calibration_status(
                 }
             }),
         ),
-        AnyStation::Helical(_) => (None, None),
+        AnyStation::Helical(_) | AnyStation::Concentric(_) => (None, None),
     }
 }
 
@@ -479,6 +479,9 @@ impl ServiceSink {
                 let (kind, density) = match s {
                     AnyStation::Marsh(_) => ("marsh", None),
                     AnyStation::Helical(h) => ("helical", Some(h.config().density_kg_m3)),
+                    // Its density enters the Taylor and Reynolds numbers
+                    // only; it is not the mud weight the page shows.
+                    AnyStation::Concentric(_) => ("concentric", None),
                 };
                 if let Some(d) = density {
                     densities.insert(s.name().to_string(), d);
@@ -899,7 +902,7 @@ impl<W: Write> Writer<W> {
 fn seed_last_measurements(store: &Store, st: &mut Status) {
     for s in &mut st.stations {
         let q = super::store::Query {
-            kinds: &["cycle", "interval"],
+            kinds: super::store::MEASUREMENT_KINDS,
             station: Some(&s.name),
             since_unix_s: None,
             after_id: None,
@@ -994,6 +997,7 @@ fn describe<'a>(ev: &LoopEvent<'a>) -> (&'a str, &'static str, Option<f64>) {
         }
         LoopEvent::Cycle(r) => (&r.station, "cycle", Some(r.finished_s)),
         LoopEvent::Interval(r) => (&r.station, "interval", Some(r.finished_s)),
+        LoopEvent::Concentric(r) => (&r.station, "concentric", Some(r.finished_s)),
         LoopEvent::Fault(f) => (&f.station, "fault", Some(f.at_s)),
         LoopEvent::Phase { t_s, change } => (&change.station, "phase", Some(t_s)),
         LoopEvent::Control { t_s, station, .. } => (station, "control", Some(t_s)),
@@ -1034,6 +1038,11 @@ impl Sink for ServiceSink {
                     r,
                     self.densities.get(&r.station).copied(),
                 )),
+                compute: self.last_compute.take(),
+            },
+            LoopEvent::Concentric(r) => Update::Measurement {
+                interval: true,
+                report: Box::new(MudReport::from_concentric(r)),
                 compute: self.last_compute.take(),
             },
             LoopEvent::Waiting

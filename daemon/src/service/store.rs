@@ -139,6 +139,10 @@ impl StoreError {
     }
 }
 
+/// The stored kinds that are measurements: a Marsh cycle, a helical
+/// interval, a concentric interval.
+pub const MEASUREMENT_KINDS: &[&str] = &["cycle", "interval", "concentric"];
+
 /// A damaged database moved aside (see the module docs).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Aside {
