@@ -124,6 +124,14 @@ pub struct ConcentricConfig {
     pub reference_shear_rate_1_s: f64,
     /// `n` is flagged unresolved above this standard uncertainty.
     pub max_n_std: f64,
+    /// CT2's point-to-point repeatability, relative: what a point's own
+    /// scatter does not show (the settling tail, hysteresis), added to each
+    /// torque point's σ. The simulated rig's points scatter by about 1e-3
+    /// between intervals where their σ said 3e-4.
+    pub torque_repeatability_rel: f64,
+    /// CFM5's point-to-point repeatability, relative, added to each axial
+    /// point's flow σ in the same way.
+    pub flow_repeatability_rel: f64,
     /// Resolution of CT2's transmitter, N·m (the standard error keeps the
     /// rounding the noise does not dither, as for the flow).
     pub torque_resolution_n_m: f64,
@@ -169,6 +177,8 @@ impl Default for ConcentricConfig {
             density_kg_m3: 1200.0,
             reference_shear_rate_1_s: 100.0,
             max_n_std: 0.1,
+            torque_repeatability_rel: 1e-3,
+            flow_repeatability_rel: 1e-3,
             torque_resolution_n_m: 1e-7,
             speed_resolution_rad_s: 1e-4,
             flow_resolution_m3_s: 1e-9,
@@ -239,6 +249,8 @@ impl ConcentricConfig {
             errs.push(bad("speed_tolerance_rel", "must be below 0.5"));
         }
         for (f, v) in [
+            ("torque_repeatability_rel", self.torque_repeatability_rel),
+            ("flow_repeatability_rel", self.flow_repeatability_rel),
             ("torque_resolution_n_m", self.torque_resolution_n_m),
             ("speed_resolution_rad_s", self.speed_resolution_rad_s),
             ("flow_resolution_m3_s", self.flow_resolution_m3_s),
@@ -391,7 +403,14 @@ struct Interval {
     windows: (SteadyWindow, SteadyWindow),
     point: Option<(Duration, PointStats)>,
     zero: Option<Zero>,
+    /// When the zero's point was taken (its middle), s.
+    zero_at_s: f64,
     torque_points: Vec<ConcentricTorquePoint>,
+    /// When each torque point was taken (its middle), s.
+    torque_points_at_s: Vec<f64>,
+    /// CT2's readings during the flow sweep's points, with CM1 stopped: the
+    /// zero again after the speed sweep, and their mean time.
+    zero_end: Vec<(f64, f64)>,
     axial_points: Vec<ConcentricAxialPoint>,
     unsteady_steps: usize,
     lost_at_start: u64,
@@ -700,7 +719,10 @@ impl ConcentricStation {
             windows: (SteadyWindow::new(w), SteadyWindow::new(w)),
             point: None,
             zero: None,
+            zero_at_s: 0.0,
             torque_points: Vec::new(),
+            torque_points_at_s: Vec::new(),
+            zero_end: Vec::new(),
             axial_points: Vec::new(),
             unsteady_steps: 0,
             lost_at_start: self.link.lost_frames,
@@ -1018,8 +1040,9 @@ impl ConcentricStation {
                 if now < *since + point_len {
                     return;
                 }
-                if let Some((_, st)) = i.point.take() {
-                    self.take_point(step, &st);
+                if let Some((since, st)) = i.point.take() {
+                    let mid_s = 0.5 * (secs(since) + secs(now));
+                    self.take_point(step, &st, mid_s);
                 }
                 self.next_step(now);
             }
@@ -1027,7 +1050,7 @@ impl ConcentricStation {
     }
 
     /// A finished point into the interval.
-    fn take_point(&mut self, step: Step, st: &PointStats) {
+    fn take_point(&mut self, step: Step, st: &PointStats, mid_s: f64) {
         let cfg = &self.cfg;
         let (q_step, p_step) =
             crate::shared::rounding_steps(cfg.flow_resolution_m3_s, cfg.pressure_resolution_pa);
@@ -1038,6 +1061,7 @@ impl ConcentricStation {
             .speed_resolution_rad_s
             .max(protocol::signal::MOTOR_FEEDBACK.signals[0].factor);
         let l = cfg.tap_length_m;
+        let (t_rep, q_rep) = (cfg.torque_repeatability_rel, cfg.flow_repeatability_rel);
         let Phase::Measure(i) = &mut self.phase else {
             return;
         };
@@ -1050,6 +1074,7 @@ impl ConcentricStation {
                         head_pa: st.dp.mean(),
                         head_sem_pa: st.dp.std_of_mean_quantised(p_step),
                     });
+                    i.zero_at_s = mid_s;
                 }
             }
             Step::Speed(_) => {
@@ -1069,20 +1094,29 @@ impl ConcentricStation {
                     torque_sem_n_m: st
                         .torque
                         .std_of_mean_quantised(t_step)
-                        .hypot(z.torque_sem_n_m),
+                        .hypot(z.torque_sem_n_m)
+                        .hypot(t_rep * (st.torque.mean() - z.torque_n_m)),
                     gradient_pa_m: grad,
                 });
+                i.torque_points_at_s.push(mid_s);
             }
             Step::Flow(opening_pct) => {
                 let (Some(z), true) = (i.zero, st.dp.count() >= 3 && st.flow.count() >= 3) else {
                     return;
                 };
+                if st.torque.count() >= 3 {
+                    // CM1 stopped: CT2 reads its zero again.
+                    i.zero_end.push((mid_s, st.torque.mean()));
+                }
                 i.axial_points.push(ConcentricAxialPoint {
                     opening_pct,
                     gradient_pa_m: (st.dp.mean() - z.head_pa) / l,
                     gradient_sem_pa_m: st.dp.std_of_mean_quantised(p_step).hypot(z.head_sem_pa) / l,
                     flow_m3_s: st.flow.mean(),
-                    flow_sem_m3_s: st.flow.std_of_mean_quantised(q_step),
+                    flow_sem_m3_s: st
+                        .flow
+                        .std_of_mean_quantised(q_step)
+                        .hypot(q_rep * st.flow.mean()),
                     speed_rad_s: if st.speed.count() > 0 {
                         st.speed.mean().max(0.0)
                     } else {
@@ -1149,6 +1183,7 @@ impl ConcentricStation {
             started_s: secs(i.started),
             finished_s: secs(now),
             torque_zero_n_m: i.zero.map(|z| z.torque_n_m),
+            torque_zero_end_n_m: None,
             head_zero_pa: i.zero.map(|z| z.head_pa),
             torque_points: i.torque_points.clone(),
             axial_points: i.axial_points.clone(),
@@ -1165,13 +1200,41 @@ impl ConcentricStation {
             error: None,
             lost_frames: lost,
         };
+        // The zero again after the speed sweep (CT2 during the flow sweep,
+        // CM1 stopped): each torque point's zero is the line between the
+        // two in time, so a zero drifting steadily leaves no bias; one that
+        // moved by more than a hundredth of the smallest torque is flagged.
+        let mut torque_points = i.torque_points.clone();
+        if let (Some(z), false) = (i.zero, i.zero_end.is_empty()) {
+            let n = i.zero_end.len() as f64;
+            let t2 = i.zero_end.iter().map(|p| p.0).sum::<f64>() / n;
+            let z2 = i.zero_end.iter().map(|p| p.1).sum::<f64>() / n;
+            let moved = z2 - z.torque_n_m;
+            rec.torque_zero_end_n_m = Some(z2);
+            if t2 > i.zero_at_s {
+                for (p, &at) in torque_points.iter_mut().zip(&i.torque_points_at_s) {
+                    let share = ((at - i.zero_at_s) / (t2 - i.zero_at_s)).clamp(0.0, 1.0);
+                    p.torque_n_m -= share * moved;
+                    // Half the move as the interpolation's own doubt.
+                    p.torque_sem_n_m = p.torque_sem_n_m.hypot(0.5 * share * moved);
+                }
+            }
+            let smallest = torque_points
+                .iter()
+                .map(|p| p.torque_n_m.abs())
+                .fold(f64::INFINITY, f64::min);
+            if moved.abs() > 0.01 * smallest {
+                rec.flags.push(Flag::TorqueZeroMoved);
+            }
+        }
+        rec.torque_points = torque_points;
         if i.zero.is_none() {
             rec.error = Some(
                 "no zero: CT2 and the taps never settled with CM1 stopped and CCV6 shut".into(),
             );
             return rec;
         }
-        let tp: Vec<TorquePoint> = i
+        let tp: Vec<TorquePoint> = rec
             .torque_points
             .iter()
             .map(|p| TorquePoint {

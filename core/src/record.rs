@@ -101,6 +101,11 @@ pub enum Flag {
     /// Strain gauge 19's zero moved since the last rest (its mass changed
     /// by more than the mud its level says): no density is given.
     TareMoved,
+    /// Concentric station: CT2's zero moved between the start of the
+    /// speed sweep and the flow sweep by more than a hundredth of the
+    /// smallest torque; the points are corrected along the line between
+    /// the two zeros and carry half the move in their σ.
+    TorqueZeroMoved,
     /// No density could be computed (no level or mass change): none given.
     NoDensity,
     /// Strain gauge 19's zero could not be confirmed after the return (the
@@ -755,7 +760,8 @@ pub struct ConcentricTorquePoint {
     pub speed_sem_rad_s: f64,
     /// CT2's mean torque less the interval's zero, N·m.
     pub torque_n_m: f64,
-    /// Its standard error (the zero's included), N·m.
+    /// Its standard uncertainty: the mean's standard error, the zero's,
+    /// and the configured repeatability, N·m.
     pub torque_sem_n_m: f64,
     /// The axial gradient while it was taken (0 with CCV6 shut, within
     /// the gauges' noise), Pa/m.
@@ -774,7 +780,8 @@ pub struct ConcentricAxialPoint {
     pub gradient_sem_pa_m: f64,
     /// CFM5's mean flow, m³/s.
     pub flow_m3_s: f64,
-    /// Its standard error, m³/s.
+    /// Its standard uncertainty (the mean's standard error and the
+    /// configured repeatability), m³/s.
     pub flow_sem_m3_s: f64,
     /// CM1's mean speed while it was taken, rad/s.
     pub speed_rad_s: f64,
@@ -829,12 +836,15 @@ pub struct ConcentricRecord {
     pub started_s: f64,
     /// End (s).
     pub finished_s: f64,
-    /// CT2's zero with CM1 stopped, N·m (taken off every torque point).
+    /// CT2's zero with CM1 stopped before the speed sweep, N·m.
     pub torque_zero_n_m: Option<f64>,
+    /// CT2's zero again during the flow sweep (CM1 stopped), N·m: each
+    /// torque point's zero is the line between the two in time.
+    pub torque_zero_end_n_m: Option<f64>,
     /// `p3 − p4` at rest with CCV6 shut: the static head between the taps
     /// (taken off every axial point), Pa.
     pub head_zero_pa: Option<f64>,
-    /// The speed sweep's points.
+    /// The speed sweep's points, their zero taken off.
     pub torque_points: Vec<ConcentricTorquePoint>,
     /// The flow sweep's points.
     pub axial_points: Vec<ConcentricAxialPoint>,

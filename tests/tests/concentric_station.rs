@@ -216,8 +216,11 @@ fn wall_slip_is_flagged_not_reported() {
     judge(&scene, &rs);
 }
 
-/// CT2's zero drifting: each interval's zero takes it off; what is left
-/// within an interval is either inside the stated σ or flagged.
+/// CT2's zero drifting: the zero before the speed sweep and the one read
+/// again during the flow sweep (CM1 stopped) give each torque point its
+/// zero along the line between them; the move is flagged, and no value is
+/// off by more than its σ says. (Without the second zero 5 of 30 such
+/// intervals stated values 0.8 % off with a σ of 0.08 %.)
 #[test]
 fn a_drifting_torque_zero_gives_no_confident_wrong_value() {
     let scene = Scene::load("concentric-torque-drift").unwrap();
@@ -229,7 +232,12 @@ fn a_drifting_torque_zero_gives_no_confident_wrong_value() {
     let zero = last.torque_zero_n_m.unwrap();
     let expect = 5e-7 * last.started_s;
     assert!((zero / expect - 1.0).abs() < 0.1, "{zero} vs {expect}");
-    judge(&scene, &rs);
+    assert!(
+        rs.iter().all(|r| r.flags.contains(&Flag::TorqueZeroMoved)),
+        "{rs:?}"
+    );
+    let (stated, _) = judge(&scene, &rs);
+    assert!(stated >= 3, "{stated} of 4 intervals gave a value");
 }
 
 /// `[[concentric]]` in a run file: parsed, built on the free node ids, and
