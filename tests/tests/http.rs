@@ -1285,3 +1285,79 @@ fn status_lists_each_bus_and_a_station_on_each_measures() {
         );
     }
 }
+
+/// Issue 18: a concentric-cylinder station in the service: `/status` names
+/// its kind and carries its last record (both methods, their agreement),
+/// the mud report has its combined viscosity and no mud weight, and the
+/// page shows the two methods, their agreement and that it measures no
+/// density (headless Chromium, when there is one).
+#[test]
+fn a_concentric_station_on_status_and_the_page() {
+    let config = "interface = \"vcan0\"\n[[concentric]]\nname = \"concentric-1\"\nslot = 2\n\
+                  density_kg_m3 = 870.0\n";
+    let d = demo_with("concentric", Some(config), |_| {});
+    let addr = d.addr;
+    // An interval takes 75 s of rig time at the demo's real-time pace.
+    let st = wait_status(
+        addr,
+        "a concentric interval",
+        Duration::from_secs(240),
+        |st| station(st, "concentric-1")["measurements"].as_u64() >= Some(1),
+    );
+    let s = station(&st, "concentric-1");
+    assert_eq!(s["kind"], "concentric", "{s}");
+    let lm = &s["last_measurement"];
+    assert_eq!(lm["record"], "concentric", "{lm}");
+    for side in ["torque_fit", "axial_fit"] {
+        let v = lm[side]["viscosity_pa_s"].as_f64().unwrap_or(f64::NAN);
+        assert!((v / 0.05 - 1.0).abs() < 0.02, "{side}: {lm}");
+    }
+    let m = &s["last_mud_report"];
+    let cp = m["apparent_viscosity_cp"].as_f64().unwrap_or(f64::NAN);
+    assert!((cp / 50.0 - 1.0).abs() < 0.02, "{m}");
+    assert!(m["density_ppg"].is_null(), "no mud weight measured: {m}");
+    let kinds: Vec<String> = get(addr, "/measurements?limit=10")
+        .json()
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v["record"].as_str().unwrap_or("").to_string())
+        .collect();
+    assert!(kinds.iter().any(|k| k == "concentric"), "{kinds:?}");
+    if tool("chromium", "--version").is_none() {
+        return;
+    }
+    let out = Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-dev-shm-usage",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--timeout=5000",
+            "--dump-dom",
+        ])
+        .arg(format!("http://{addr}/"))
+        .output()
+        .expect("chromium runs");
+    let dom = String::from_utf8_lossy(&out.stdout);
+    for text in [
+        "data-station=\"concentric-1\"",
+        "from the torque (eq 2.9)",
+        "from the axial flux (eq 2.10)",
+        "Methods agree",
+        "not measured by this station",
+    ] {
+        assert!(dom.contains(text), "{text:?} not on the page");
+    }
+    let combined = lm["viscosity_pa_s"]
+        .as_f64()
+        .map(|v| format!("{:.2} ± ", v * 1e3));
+    if let Some(c) = combined {
+        assert!(
+            dom.contains(&c),
+            "{c:?} (the combined value) not on the page"
+        );
+    }
+}

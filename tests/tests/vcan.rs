@@ -1112,3 +1112,63 @@ fn one_rheod_on_two_interfaces_measures_on_both_and_an_outage_stops_one() {
     );
     assert!(daemon.stop("-TERM").success());
 }
+
+/// Issue 18: a concentric-cylinder station over vcan against the simulated
+/// rig of `concentric-oil` in slot 2 (nodes 65, 66, 79, 88, 93, 95): one
+/// whole interval (zero, speed sweep, flow sweep) gives the oil's viscosity,
+/// both methods agreeing, and SIGTERM leaves the motor stopped.
+#[test]
+fn a_concentric_interval_over_vcan() {
+    let _bus = BUS.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(ifname) = vcan_or_skip("a_concentric_interval_over_vcan") else {
+        return;
+    };
+    let dir = artefacts();
+    let data_dir = dir.join("rheod-concentric.data");
+    let config = dir.join("rheod-concentric.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "interface = \"{ifname}\"\ndata_dir = \"{}\"\n[http]\nbind = \"off\"\n\
+             [[concentric]]\nname = \"concentric-1\"\nslot = 2\ndensity_kg_m3 = 870.0\n",
+            data_dir.display()
+        ),
+    )
+    .unwrap();
+    let mut rig = device_sim("concentric-oil", 2, &ifname);
+    let t0 = Instant::now();
+    let mut daemon = rheod(&config);
+    let r = daemon.wait_for(
+        "a concentric interval record",
+        Duration::from_secs(400),
+        is_record("concentric"),
+    );
+    println!(
+        "vcan: concentric interval over {ifname} after {:.1} s: viscosity {} ± {} Pa·s, agreement p {}, flags {}",
+        t0.elapsed().as_secs_f64(),
+        r["viscosity_pa_s"],
+        r["viscosity_std_pa_s"],
+        r["agreement_p_value"],
+        r["flags"]
+    );
+    let status = daemon.stop("-TERM");
+    assert!(status.success(), "rheod exits cleanly on SIGTERM: {status}");
+    let after: Vec<Value> = daemon.json();
+    assert!(rig.stop("-TERM").success());
+    assert!(
+        after.iter().all(|v| v["event"] != "fault"),
+        "no fault: {after:?}"
+    );
+    let last_phase = after.iter().rev().find(|v| v["event"] == "phase").unwrap();
+    assert_eq!(last_phase["to"], "idle", "SIGTERM left the station safe");
+    // Both methods measured the oil; the combined value is within 2 % of
+    // 0.05 Pa·s (the rig's transmitters keep their default accuracy).
+    for side in ["torque_fit", "axial_fit"] {
+        let v = r[side]["viscosity_pa_s"].as_f64().unwrap_or(f64::NAN);
+        assert!((v / 0.05 - 1.0).abs() < 0.02, "{side} {v}: {r}");
+    }
+    let mu = r["viscosity_pa_s"].as_f64().unwrap_or(f64::NAN);
+    assert!((mu / 0.05 - 1.0).abs() < 0.02, "viscosity {mu}: {r}");
+    assert_eq!(r["torque_points"].as_array().map(Vec::len), Some(4), "{r}");
+    assert_eq!(r["axial_points"].as_array().map(Vec::len), Some(4), "{r}");
+}
