@@ -1158,16 +1158,19 @@ impl ConcentricStation {
         else {
             return;
         };
-        let record = self.record(&i, now);
-        self.link.push(Output::Concentric(Box::new(record)));
+        // The fits take 35–290 ms: too long for the loop that drives the
+        // valves. The shell runs the job off it and reports its record.
+        let job = self.job(&i, now);
+        self.link.push(Output::Analyse(Box::new(job)));
         // Straight on to the next interval: the line flows on. The phase
         // change goes from the last step's phase to the zero.
         self.phase = Phase::Measure(i);
         self.begin_interval(now);
     }
 
-    /// The interval's record: its points, the analysis, the flags.
-    fn record(&self, i: &Interval, now: Duration) -> ConcentricRecord {
+    /// The interval's record before its analysis: its points (their zero
+    /// taken off), the flags so far; and what the analysis needs.
+    fn job(&self, i: &Interval, now: Duration) -> ConcentricJob {
         let mut flags: Vec<Flag> = Vec::new();
         if i.unsteady_steps > 0 {
             flags.push(Flag::StepNotSteady);
@@ -1232,76 +1235,11 @@ impl ConcentricStation {
             rec.error = Some(
                 "no zero: CT2 and the taps never settled with CM1 stopped and CCV6 shut".into(),
             );
-            return rec;
         }
-        let tp: Vec<TorquePoint> = rec
-            .torque_points
-            .iter()
-            .map(|p| TorquePoint {
-                omega_rad_s: p.speed_rad_s,
-                omega_std_rad_s: p.speed_sem_rad_s,
-                torque_n_m: p.torque_n_m,
-                torque_std_n_m: p.torque_sem_n_m,
-                gradient_pa_m: p.gradient_pa_m,
-            })
-            .collect();
-        let ap: Vec<AxialPoint> = i
-            .axial_points
-            .iter()
-            .map(|p| AxialPoint {
-                gradient_pa_m: p.gradient_pa_m,
-                gradient_std_pa_m: p.gradient_sem_pa_m,
-                flow_m3_s: p.flow_m3_s,
-                flow_std_m3_s: p.flow_sem_m3_s,
-                omega_rad_s: p.speed_rad_s,
-            })
-            .collect();
-        let a = couette_fit::analyse(&tp, &ap, &self.cfg.setup());
-        let fit = |f: &FlowCurveFit| {
-            let (eta, sd) = f.viscosity_at(rate);
-            let finite = sd.is_finite();
-            ConcentricFit {
-                model: f.model,
-                yield_stress_pa: f.law.yield_stress_pa,
-                yield_stress_std_pa: f.yield_stress_std_pa,
-                consistency_k_pa_sn: f.law.consistency_k_pa_sn,
-                consistency_k_std_pa_sn: f.consistency_k_std_pa_sn,
-                flow_behaviour_n: f.law.flow_behaviour_n,
-                flow_behaviour_n_std: f.flow_behaviour_n_std,
-                viscosity_pa_s: finite.then_some(eta),
-                viscosity_std_pa_s: finite.then_some(sd),
-                points_used: f.points_used,
-                points_dropped: f.points_dropped,
-                shear_rate_range_1_s: f.rate_range_1_s,
-                misfit: f.misfit,
-                coupling_bound: f.coupling_bound,
-            }
-        };
-        rec.torque_fit = a.torque.as_ref().map(fit);
-        rec.axial_fit = a.axial.as_ref().map(fit);
-        rec.combined_fit = a.combined.as_ref().map(fit);
-        if let Some(ag) = &a.agreement {
-            rec.agreement_chi2 = Some(ag.chi2);
-            rec.agreement_dof = Some(ag.dof);
-            rec.agreement_p_value = Some(ag.p_value);
+        ConcentricJob {
+            record: rec,
+            setup: self.cfg.setup(),
         }
-        if let Some((eta, sd)) = a.viscosity_pa_s {
-            rec.viscosity_pa_s = Some(eta);
-            rec.viscosity_std_pa_s = Some(sd);
-        }
-        for f in &a.flags {
-            if !rec.flags.contains(f) {
-                rec.flags.push(*f);
-            }
-        }
-        if a.torque.is_none() && a.axial.is_none() {
-            rec.error = Some(format!(
-                "no flow curve: {} torque and {} axial points usable",
-                i.torque_points.len(),
-                i.axial_points.len()
-            ));
-        }
-        rec
     }
 }
 
@@ -1329,6 +1267,104 @@ impl Step {
     /// For the flow reading: the flow step's second window.
     fn is_flow(self) -> Option<bool> {
         matches!(self, Step::Flow(_)).then_some(false)
+    }
+}
+
+/// A finished interval whose fits are still to be made: the sweeps' points
+/// (their zero taken off) in a record without fits, and the setup. The
+/// station hands it out ([`Output::Analyse`]); the shell runs
+/// [`ConcentricJob::analyse`] off the loop that drives the valves (the
+/// fits take 35–290 ms) and reports the record it returns. Pure: no clock,
+/// no I/O.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConcentricJob {
+    record: ConcentricRecord,
+    setup: CouetteSetup,
+}
+
+impl ConcentricJob {
+    /// The station that measured it.
+    pub fn station(&self) -> &str {
+        &self.record.station
+    }
+
+    /// The interval's record with its fits, agreement, combined value and
+    /// flags ([`couette_fit::analyse`]); a record that already says why
+    /// there is no measurement (no zero) comes back as it was.
+    pub fn analyse(self) -> ConcentricRecord {
+        let mut record = self.record;
+        if record.error.is_some() {
+            return record;
+        }
+        let rate = record.reference_shear_rate_1_s;
+        let tp: Vec<TorquePoint> = record
+            .torque_points
+            .iter()
+            .map(|p| TorquePoint {
+                omega_rad_s: p.speed_rad_s,
+                omega_std_rad_s: p.speed_sem_rad_s,
+                torque_n_m: p.torque_n_m,
+                torque_std_n_m: p.torque_sem_n_m,
+                gradient_pa_m: p.gradient_pa_m,
+            })
+            .collect();
+        let ap: Vec<AxialPoint> = record
+            .axial_points
+            .iter()
+            .map(|p| AxialPoint {
+                gradient_pa_m: p.gradient_pa_m,
+                gradient_std_pa_m: p.gradient_sem_pa_m,
+                flow_m3_s: p.flow_m3_s,
+                flow_std_m3_s: p.flow_sem_m3_s,
+                omega_rad_s: p.speed_rad_s,
+            })
+            .collect();
+        let a = couette_fit::analyse(&tp, &ap, &self.setup);
+        let fit = |f: &FlowCurveFit| {
+            let (eta, sd) = f.viscosity_at(rate);
+            let finite = sd.is_finite();
+            ConcentricFit {
+                model: f.model,
+                yield_stress_pa: f.law.yield_stress_pa,
+                yield_stress_std_pa: f.yield_stress_std_pa,
+                consistency_k_pa_sn: f.law.consistency_k_pa_sn,
+                consistency_k_std_pa_sn: f.consistency_k_std_pa_sn,
+                flow_behaviour_n: f.law.flow_behaviour_n,
+                flow_behaviour_n_std: f.flow_behaviour_n_std,
+                viscosity_pa_s: finite.then_some(eta),
+                viscosity_std_pa_s: finite.then_some(sd),
+                points_used: f.points_used,
+                points_dropped: f.points_dropped,
+                shear_rate_range_1_s: f.rate_range_1_s,
+                misfit: f.misfit,
+                coupling_bound: f.coupling_bound,
+            }
+        };
+        record.torque_fit = a.torque.as_ref().map(fit);
+        record.axial_fit = a.axial.as_ref().map(fit);
+        record.combined_fit = a.combined.as_ref().map(fit);
+        if let Some(ag) = &a.agreement {
+            record.agreement_chi2 = Some(ag.chi2);
+            record.agreement_dof = Some(ag.dof);
+            record.agreement_p_value = Some(ag.p_value);
+        }
+        if let Some((eta, sd)) = a.viscosity_pa_s {
+            record.viscosity_pa_s = Some(eta);
+            record.viscosity_std_pa_s = Some(sd);
+        }
+        for f in &a.flags {
+            if !record.flags.contains(f) {
+                record.flags.push(*f);
+            }
+        }
+        if a.torque.is_none() && a.axial.is_none() {
+            record.error = Some(format!(
+                "no flow curve: {} torque and {} axial points usable",
+                record.torque_points.len(),
+                record.axial_points.len()
+            ));
+        }
+        record
     }
 }
 

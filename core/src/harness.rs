@@ -180,7 +180,10 @@ impl Harness {
                 }
                 Output::Record(r) => self.events.push(Event::Record(r)),
                 Output::Interval(r) => self.events.push(Event::Interval(r)),
-                Output::Concentric(r) => self.events.push(Event::Concentric(r)),
+                // No loop to keep free here: the analysis runs at once.
+                Output::Analyse(job) => {
+                    self.events.push(Event::Concentric(Box::new(job.analyse())))
+                }
                 Output::Fault(f) => self.events.push(Event::Fault(f)),
                 Output::Phase(p) => self.events.push(Event::Phase(p)),
             }

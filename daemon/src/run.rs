@@ -17,6 +17,12 @@
 //! made. Until one arrives the intervals fit Newtonian and power law only
 //! and say so.
 //!
+//! A concentric station's interval fits (35–290 ms) would stall the loop
+//! past [`LOOP_STALL_MIN`]: the station hands them out as a job
+//! ([`Output::Analyse`]), which runs on tokio's blocking pool while the loop
+//! goes on; its record comes back through the `select!` and goes out like
+//! any other, and shutdown waits for the jobs still running.
+//!
 //! This module owns the loop; it must not hold station logic — that lives in
 //! the cores — nor the configuration, which is [`crate::config`]'s (imported
 //! here, as by the service; `RunConfig` is re-exported at its old path). It
@@ -708,6 +714,74 @@ pub(crate) fn spawn_hb_tables(
     }
 }
 
+/// What an analysis off the loop gives back: the record and how long its
+/// fits took, or why it gave none (a panic in the fits, caught).
+type Analysed = Result<(Box<ConcentricRecord>, Duration), String>;
+
+/// The concentric stations' analyses ([`Output::Analyse`]), each on tokio's
+/// blocking pool so that the loop driving the valves never waits for the
+/// fits (35–290 ms); their records come back through the loop's `select!`
+/// in the order they finish. At shutdown the loop waits for those still
+/// running: none is lost.
+struct Analyses {
+    tx: tokio::sync::mpsc::UnboundedSender<Analysed>,
+    rx: tokio::sync::mpsc::UnboundedReceiver<Analysed>,
+    pending: usize,
+}
+
+impl Analyses {
+    fn new() -> Self {
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        Analyses { tx, rx, pending: 0 }
+    }
+
+    fn start(&mut self, job: Box<rheo_core::concentric::ConcentricJob>) {
+        let tx = self.tx.clone();
+        self.pending += 1;
+        tokio::task::spawn_blocking(move || {
+            // The real time the fits took, not tokio's (paused in a
+            // paced demo).
+            let t0 = std::time::Instant::now();
+            let station = job.station().to_string();
+            let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.analyse()))
+                .map(|r| (Box::new(r), t0.elapsed()))
+                .map_err(|_| format!("the analysis of {station}'s interval panicked"));
+            // The loop has stopped only after every pending one came back.
+            let _ = tx.send(out);
+        });
+    }
+
+    /// The next finished analysis; never ready while none is running.
+    async fn next(&mut self) -> Analysed {
+        if self.pending == 0 {
+            return std::future::pending().await;
+        }
+        let out = self.rx.recv().await;
+        self.pending -= 1;
+        // The sender lives in `self`: the channel cannot close.
+        out.unwrap_or_else(|| Err("the analysis channel closed".into()))
+    }
+}
+
+/// A finished analysis to the sink.
+fn report_analysed(
+    out: Analysed,
+    sink: &mut impl Sink,
+    summary: &mut RunSummary,
+) -> Result<(), RunError> {
+    match out {
+        Ok((r, took)) => {
+            summary.records += 1;
+            sink.computed(took);
+            sink.emit(LoopEvent::Concentric(&r))
+        }
+        Err(why) => {
+            tracing::error!(%why, "no record for an interval");
+            Ok(())
+        }
+    }
+}
+
 async fn next_hb_table(
     rx: &mut Option<tokio::sync::mpsc::UnboundedReceiver<HbTableResult>>,
 ) -> Option<HbTableResult> {
@@ -780,7 +854,16 @@ pub async fn run_stations<T: Transport>(
             sink.frame(t, i, &msg);
         }
     }
-    drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
+    let mut analyses = Analyses::new();
+    drain(
+        &mut set,
+        &mut bus,
+        clock.peek(),
+        sink,
+        &mut summary,
+        &mut analyses,
+    )
+    .await?;
     let mut next_tick = Instant::now() + TICK;
     let mut hb_tables = spawn_hb_tables(set.hb_tables_wanted());
     // When the loop last woke: a turn (the cores' work, the reports, the
@@ -820,6 +903,7 @@ pub async fn run_stations<T: Transport>(
             (b, ev) = bus.recv() => Wake::Bus(b, ev),
             c = next_control(&mut control) => Wake::Control(c),
             t = next_hb_table(&mut hb_tables) => Wake::HbTable(t),
+            a = analyses.next() => Wake::Analysed(a),
             () = tokio::time::sleep_until(next_tick) => Wake::Tick,
             () = sleep_until(deadline) => Wake::Timer,
         };
@@ -851,7 +935,20 @@ pub async fn run_stations<T: Transport>(
                 tracing::info!("shutdown: every station to its safe state");
                 sink.stopping();
                 set.handle_command(clock.now(), OperatorCommand::Abort);
-                drain(&mut set, &mut bus, clock.now(), sink, &mut summary).await?;
+                drain(
+                    &mut set,
+                    &mut bus,
+                    clock.now(),
+                    sink,
+                    &mut summary,
+                    &mut analyses,
+                )
+                .await?;
+                // The intervals whose fits are still running are not lost.
+                while analyses.pending > 0 {
+                    let out = analyses.next().await;
+                    report_analysed(out, sink, &mut summary)?;
+                }
                 break;
             }
             Wake::Bus(b, ev) => match ev {
@@ -933,6 +1030,7 @@ pub async fn run_stations<T: Transport>(
                 }
                 None => control = None,
             },
+            Wake::Analysed(out) => report_analysed(out, sink, &mut summary)?,
             Wake::HbTable(t) => match t {
                 Some(Ok(table)) => set.handle_hb_table(&table),
                 Some(Err(e)) => {
@@ -954,7 +1052,15 @@ pub async fn run_stations<T: Transport>(
             }
         }
         sink.computed(took);
-        drain(&mut set, &mut bus, clock.peek(), sink, &mut summary).await?;
+        drain(
+            &mut set,
+            &mut bus,
+            clock.peek(),
+            sink,
+            &mut summary,
+            &mut analyses,
+        )
+        .await?;
     }
     summary.bus = bus.stats();
     Ok(summary)
@@ -1083,6 +1189,8 @@ enum Wake {
     Control(Option<Control>),
     /// A yield-stress table (`None`: the table thread is done).
     HbTable(Option<HbTableResult>),
+    /// A concentric interval's analysis came back from off the loop.
+    Analysed(Analysed),
     /// The once-a-second tick.
     Tick,
     /// The stations' earliest timer.
@@ -1125,6 +1233,7 @@ async fn drain<T: Transport>(
     now: Duration,
     sink: &mut impl Sink,
     summary: &mut RunSummary,
+    analyses: &mut Analyses,
 ) -> Result<(), RunError> {
     while let Some((b, o)) = set.poll_routed() {
         match o {
@@ -1146,10 +1255,7 @@ async fn drain<T: Transport>(
                 summary.records += 1;
                 sink.emit(LoopEvent::Interval(&r))?;
             }
-            Output::Concentric(r) => {
-                summary.records += 1;
-                sink.emit(LoopEvent::Concentric(&r))?;
-            }
+            Output::Analyse(job) => analyses.start(job),
             Output::Fault(f) => {
                 summary.faults += 1;
                 tracing::warn!(station = %f.station, cause = %f.message, "fault: safe state");

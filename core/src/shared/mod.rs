@@ -23,9 +23,7 @@ pub(crate) use link::{Link, Nodes};
 pub(crate) use rearm::RearmPolicy;
 pub use rearm::REARM_AFTER_MAX_S;
 
-use crate::record::{
-    ConcentricRecord, CycleRecord, FaultRecord, Interlock, IntervalRecord, PhaseChange, PhaseName,
-};
+use crate::record::{CycleRecord, FaultRecord, Interlock, IntervalRecord, PhaseChange, PhaseName};
 use protocol::{CanFrame, Message, StationSlot};
 use std::time::Duration;
 
@@ -49,8 +47,11 @@ pub enum Output {
     Record(Box<CycleRecord>),
     /// A finished helical-station interval.
     Interval(Box<IntervalRecord>),
-    /// A finished concentric-station interval.
-    Concentric(Box<ConcentricRecord>),
+    /// A finished concentric-station interval whose fits are still to be
+    /// made: the shell runs [`crate::concentric::ConcentricJob::analyse`]
+    /// off its loop and reports the record (the fits take 35–290 ms, too
+    /// long to hold the valves' loop).
+    Analyse(Box<crate::concentric::ConcentricJob>),
     /// An interlock tripped.
     Fault(FaultRecord),
     /// The phase changed.
