@@ -132,6 +132,16 @@ pub struct ConcentricConfig {
     /// CFM5's point-to-point repeatability, relative, added to each axial
     /// point's flow σ in the same way.
     pub flow_repeatability_rel: f64,
+    /// CT2's calibration, a relative standard uncertainty shared by every
+    /// torque point (its accuracy class, with the torque length's
+    /// calibration): it enters the torque side's σ at full size.
+    pub torque_accuracy_rel: f64,
+    /// CFM5's calibration, relative standard uncertainty, shared by every
+    /// axial point.
+    pub flow_accuracy_rel: f64,
+    /// The gradient's calibration (the gauges' gain on the span, the taps'
+    /// distance), relative standard uncertainty.
+    pub gradient_accuracy_rel: f64,
     /// Resolution of CT2's transmitter, N·m (the standard error keeps the
     /// rounding the noise does not dither, as for the flow).
     pub torque_resolution_n_m: f64,
@@ -153,10 +163,15 @@ impl Default for ConcentricConfig {
             outer_radius_m: 0.020,
             torque_length_m: 0.10,
             tap_length_m: 0.10,
-            // Four points a sweep, geometric: the bench's default length
-            // (docs/concentric.md), 0.4–0.6 % p95 on the scenes there.
+            // Four points a sweep, geometric: the fits' bench's shortest
+            // that measures an oil and a power-law mud (docs/concentric.md).
             speeds_rad_s: vec![3.0, 8.0, 20.0, 50.0],
             flow_openings_pct: vec![100.0, 50.0, 25.0, 12.0],
+            // The station bench (docs/concentric-station.csv): with the
+            // transmitters' calibration in σ, longer points buy no accuracy
+            // on the sim's rig, but 2-s points let a slipping mud through
+            // (values |z| up to 6.8 in 4 of 30 intervals); 4-s points
+            // caught every one.
             point_s: 4.0,
             steady_window_s: 1.5,
             steady_rel_tol: 3e-3,
@@ -179,6 +194,11 @@ impl Default for ConcentricConfig {
             max_n_std: 0.1,
             torque_repeatability_rel: 1e-3,
             flow_repeatability_rel: 1e-3,
+            // A 0.1 % rotary torque transducer, a 0.2 % flow meter, 0.05 %
+            // gauges (standard uncertainties).
+            torque_accuracy_rel: 1e-3,
+            flow_accuracy_rel: 2e-3,
+            gradient_accuracy_rel: 5e-4,
             torque_resolution_n_m: 1e-7,
             speed_resolution_rad_s: 1e-4,
             flow_resolution_m3_s: 1e-9,
@@ -251,6 +271,9 @@ impl ConcentricConfig {
         for (f, v) in [
             ("torque_repeatability_rel", self.torque_repeatability_rel),
             ("flow_repeatability_rel", self.flow_repeatability_rel),
+            ("torque_accuracy_rel", self.torque_accuracy_rel),
+            ("flow_accuracy_rel", self.flow_accuracy_rel),
+            ("gradient_accuracy_rel", self.gradient_accuracy_rel),
             ("torque_resolution_n_m", self.torque_resolution_n_m),
             ("speed_resolution_rad_s", self.speed_resolution_rad_s),
             ("flow_resolution_m3_s", self.flow_resolution_m3_s),
@@ -332,6 +355,8 @@ impl ConcentricConfig {
             density_kg_m3: self.density_kg_m3,
             reference_shear_rate_1_s: self.reference_shear_rate_1_s,
             max_n_std: self.max_n_std,
+            torque_systematic_rel: self.torque_accuracy_rel,
+            axial_systematic_rel: self.flow_accuracy_rel.hypot(self.gradient_accuracy_rel),
         }
     }
 }
@@ -1338,6 +1363,8 @@ impl ConcentricJob {
                 shear_rate_range_1_s: f.rate_range_1_s,
                 misfit: f.misfit,
                 coupling_bound: f.coupling_bound,
+                systematic_rel: f.systematic_rel,
+                slip_m_per_pa_s: f.slip_m_per_pa_s,
             }
         };
         record.torque_fit = a.torque.as_ref().map(fit);

@@ -108,6 +108,14 @@ pub struct CouetteSetup {
     pub reference_shear_rate_1_s: f64,
     /// `n` is flagged unresolved above this standard uncertainty.
     pub max_n_std: f64,
+    /// The torque side's calibration (the transducer's accuracy, the
+    /// torque length's), a relative error of the stress shared by every
+    /// torque point: 0 when the points' σ is all there is.
+    pub torque_systematic_rel: f64,
+    /// The axial side's (the flow meter's accuracy and the gradient's), a
+    /// relative error of the stress at a given rate shared by every axial
+    /// point.
+    pub axial_systematic_rel: f64,
 }
 
 /// A point a side's fit sees: its kind, its σ for the current pass.
@@ -117,11 +125,22 @@ enum Point {
     Axial(AxialPoint),
 }
 
+/// The fourth parameter: Mooney's wall-slip coefficient `β` in mm/(Pa·s)
+/// (0 and fixed except in the combined fit).
+const I_SLIP: usize = 3;
+
+/// `β` in m/(Pa·s) for the parameter vector's mm/(Pa·s).
+fn slip_of(th: &[f64; P]) -> f64 {
+    th[I_SLIP] * 1e-3
+}
+
 /// The points of one fit with their effective σ.
 struct Data<'a> {
     annulus: &'a Annulus,
     points: &'a [Point],
     sigma: Vec<f64>,
+    /// The wall-slip coefficient is free (the combined fit).
+    slip: bool,
     /// Ceiling of `τy`: the smallest stress any point's flow needs.
     yield_ceiling_pa: f64,
 }
@@ -134,11 +153,25 @@ fn law_of(th: &[f64; P]) -> Law {
     }
 }
 
-/// Measured minus model, in the point's own variable (ω or Q).
-fn misfit(a: &Annulus, law: &Law, p: &Point) -> f64 {
+/// Measured minus model, in the point's own variable (ω or Q), with wall
+/// slip `beta` (m/(Pa·s)) to first order: the mud slides at `β τ_w` along
+/// each wall. The rotation gains `β (τ1/R1 + τ2/R2)`; the axial flux gains
+/// the annulus' area times `β` times the mean wall stress, `G (R2 − R1)/2`
+/// by the force balance (exact with equal wall stresses; the simulator
+/// solves the slipping flow in full, so the two differ where this does).
+fn misfit(a: &Annulus, law: &Law, beta: f64, p: &Point) -> f64 {
+    let (r1, r2) = (a.inner_radius_m, a.outer_radius_m);
     match p {
-        Point::Torque(t) => t.omega_rad_s - couette::omega_rad_s(a, law, t.torque_n_m),
-        Point::Axial(x) => x.flow_m3_s - couette::axial_flow_m3_s(a, law, x.gradient_pa_m),
+        Point::Torque(t) => {
+            let per_len = t.torque_n_m / (2.0 * std::f64::consts::PI * a.torque_length_m);
+            let slip = beta * per_len * (r1.powi(-3) + r2.powi(-3));
+            t.omega_rad_s - couette::omega_rad_s(a, law, t.torque_n_m) - slip
+        }
+        Point::Axial(x) => {
+            let area = std::f64::consts::PI * (r2 * r2 - r1 * r1);
+            let slip = beta * area * x.gradient_pa_m * (r2 - r1) / 2.0;
+            x.flow_m3_s - couette::axial_flow_m3_s(a, law, x.gradient_pa_m) - slip
+        }
     }
 }
 
@@ -148,7 +181,7 @@ impl LeastSquares for Data<'_> {
     }
 
     fn residual(&self, th: &[f64; P], i: usize) -> f64 {
-        misfit(self.annulus, &law_of(th), &self.points[i]) / self.sigma[i]
+        misfit(self.annulus, &law_of(th), slip_of(th), &self.points[i]) / self.sigma[i]
     }
 
     /// χ² to 1e-9: a change of 1e-9 χ² moves no parameter by more than
@@ -162,7 +195,7 @@ impl LeastSquares for Data<'_> {
             1e-6 * self.yield_ceiling_pa.max(1e-9),
             1e-6,
             1e-6 * th[I_N].max(0.1),
-            0.0,
+            1e-5,
         ]
     }
 
@@ -177,7 +210,13 @@ impl LeastSquares for Data<'_> {
         } else {
             1.0
         };
-        th[3] = 0.0;
+        // Either sign: a nuisance parameter, so that its σ is two-sided
+        // (a calibration difference between the sides reads as either).
+        th[I_SLIP] = if free[I_SLIP] {
+            th[I_SLIP].clamp(-100.0, 100.0)
+        } else {
+            0.0
+        };
     }
 }
 
@@ -270,6 +309,15 @@ pub struct FlowCurveFit {
     /// stress, from the largest of the points used (0 when every point had
     /// one flow alone).
     pub coupling_bound: f64,
+    /// The instruments' calibration (`CouetteSetup`'s systematics) as a
+    /// relative error of the stress: in the viscosity's σ and the
+    /// agreement's covariance at full size, like the coupling bound. The
+    /// combined fit's is the two sides' weighted as their values are.
+    pub systematic_rel: f64,
+    /// The combined fit's wall-slip coefficient and its standard
+    /// uncertainty, m/(Pa·s): a nuisance parameter, so that a slipping mud's
+    /// value is corrected and its σ says how well.
+    pub slip_m_per_pa_s: Option<(f64, f64)>,
     th: [f64; P],
     free: [bool; P],
     /// Parameter covariance over the free parameters (compact order).
@@ -305,7 +353,8 @@ impl FlowCurveFit {
         } else {
             f64::INFINITY
         };
-        (eta, eta * (stat + self.coupling_bound.powi(2)).sqrt())
+        let sys = self.coupling_bound.powi(2) + self.systematic_rel.powi(2);
+        (eta, eta * (stat + sys).sqrt())
     }
 }
 
@@ -364,7 +413,8 @@ fn free_of(model: Model) -> [bool; P] {
 }
 
 fn fit_law(d: &Data, model: Model, start: [f64; P]) -> Option<FlowCurveFit> {
-    let free = free_of(model);
+    let mut free = free_of(model);
+    free[I_SLIP] = d.slip;
     let (th, chi2) = levmar::minimise(d, start, &free)?;
     let idx = levmar::free_index(&free);
     let dof = d.points.len() - idx.len();
@@ -381,6 +431,8 @@ fn fit_law(d: &Data, model: Model, start: [f64; P]) -> Option<FlowCurveFit> {
         rate_range_1_s: (0.0, 0.0),
         misfit: false,
         coupling_bound: 0.0,
+        systematic_rel: 0.0,
+        slip_m_per_pa_s: None,
         th,
         free,
         cov: [[0.0; P]; P],
@@ -418,17 +470,10 @@ fn fit_all(
     points: &[Point],
     ceiling: f64,
     warm: &[&FlowCurveFit],
+    slip: bool,
 ) -> Vec<FlowCurveFit> {
     let a = &setup.annulus;
-    let data_for = |law: &Law| Data {
-        annulus: a,
-        points,
-        sigma: points
-            .iter()
-            .map(|p| effective_sigma(setup, law, p))
-            .collect(),
-        yield_ceiling_pa: ceiling,
-    };
+    let data_for = |law: &Law| data_of(setup, points, ceiling, law, slip);
     let best = |fits: Vec<Option<FlowCurveFit>>| {
         fits.into_iter()
             .flatten()
@@ -489,6 +534,26 @@ fn fit_all(
     out
 }
 
+/// A fit's data: the points with their effective σ under `law`.
+fn data_of<'a>(
+    setup: &'a CouetteSetup,
+    points: &'a [Point],
+    ceiling: f64,
+    law: &Law,
+    slip: bool,
+) -> Data<'a> {
+    Data {
+        annulus: &setup.annulus,
+        points,
+        sigma: points
+            .iter()
+            .map(|p| effective_sigma(setup, law, p))
+            .collect(),
+        yield_ceiling_pa: ceiling,
+        slip,
+    }
+}
+
 /// The covariance (scaled by the Birge ratio² when the law misfits), the
 /// parameters' σ and the rate range.
 fn finish(setup: &CouetteSetup, d: &Data, fit: &mut FlowCurveFit) {
@@ -515,6 +580,9 @@ fn finish(setup: &CouetteSetup, d: &Data, fit: &mut FlowCurveFit) {
     fit.yield_stress_std_pa = fit.free[I_TY].then(|| std_of(I_TY)).flatten();
     fit.consistency_k_std_pa_sn = std_of(I_LNK).map(|s| s * fit.law.consistency_k_pa_sn);
     fit.flow_behaviour_n_std = fit.free[I_N].then(|| std_of(I_N)).flatten();
+    fit.slip_m_per_pa_s = fit.free[I_SLIP]
+        .then(|| std_of(I_SLIP).map(|s| (slip_of(&fit.th), s * 1e-3)))
+        .flatten();
     let rates: Vec<f64> = d
         .points
         .iter()
@@ -633,7 +701,7 @@ fn fit_side(setup: &CouetteSetup, points: &[Point], flags: &mut Vec<Flag>) -> Op
     }
     // A preliminary law for the drop rules: the best of a plain fit.
     let ceiling = ceiling_of(&setup.annulus, &good);
-    let prelim = fit_all(setup, &good, ceiling, &[]);
+    let prelim = fit_all(setup, &good, ceiling, &[], false);
     let law = tube_fit::choose(&prelim, true)?.law;
     let (kept, dropped, unstable) = usable(setup, &law, &good);
     if unstable.vortices && !flags.contains(&Flag::TaylorVortices) {
@@ -649,27 +717,113 @@ fn fit_side(setup: &CouetteSetup, points: &[Point], flags: &mut Vec<Flag>) -> Op
         prelim
     } else {
         let warm: Vec<&FlowCurveFit> = prelim.iter().collect();
-        fit_all(setup, &kept, ceiling_of(&setup.annulus, &kept), &warm)
+        fit_all(
+            setup,
+            &kept,
+            ceiling_of(&setup.annulus, &kept),
+            &warm,
+            false,
+        )
     };
     let chosen = chosen_of(setup, &fits, &kept, dropped + (points.len() - good.len()))?;
     Some(Side { chosen, fits, kept })
 }
 
-/// Both sweeps' points under one law, from where each sweep's fits ended.
+/// Both sweeps' points under one law, from where each sweep's fits ended,
+/// with the wall-slip coefficient free: the two flows feel slip by
+/// different amounts (the flux about three times the rotation in a narrow
+/// gap), so together they tell it from the viscosity, and a slipping mud's
+/// value is corrected instead of averaged from two biased ones.
 fn fit_combined(setup: &CouetteSetup, t: &Side, x: &Side) -> Option<FlowCurveFit> {
     let mut all = t.kept.clone();
     all.extend(x.kept.iter().copied());
     let warm: Vec<&FlowCurveFit> = t.fits.iter().chain(&x.fits).collect();
-    let fits = fit_all(setup, &all, ceiling_of(&setup.annulus, &all), &warm);
-    chosen_of(
+    let ceiling = ceiling_of(&setup.annulus, &all);
+    let fits = fit_all(setup, &all, ceiling, &warm, true);
+    let mut combined = chosen_of(
         setup,
         &fits,
         &all,
         t.chosen.points_dropped + x.chosen.points_dropped,
+    )?;
+    let (value, slip) = calibration_share(setup, &combined, &all, ceiling);
+    combined.systematic_rel = value;
+    // The slip's σ with the calibration's share: a gain error of one side
+    // reads as slip as much as slip does.
+    if let Some((b, s)) = combined.slip_m_per_pa_s {
+        combined.slip_m_per_pa_s = Some((b, s.hypot(slip)));
+    }
+    Some(combined)
+}
+
+/// How the instruments' calibration moves the combined value (as a
+/// relative error of the stress) and its slip coefficient (m/(Pa·s)): the
+/// fit's linear response (one Gauss–Newton step) to every torque scaled by
+/// `1 + ε`, and to every flux, each side's share times its systematic, in
+/// quadrature. With slip free the response is not the sides' weights: the
+/// slip term turns a difference between the sides into a correction.
+fn calibration_share(
+    setup: &CouetteSetup,
+    fit: &FlowCurveFit,
+    points: &[Point],
+    ceiling: f64,
+) -> (f64, f64) {
+    const EPS: f64 = 1e-3;
+    let idx = levmar::free_index(&fit.free);
+    let d = data_of(setup, points, ceiling, &fit.law, fit.free[I_SLIP]);
+    let (normal, g0) = d.normal_equations(&fit.th, &idx);
+    let rate = setup.reference_shear_rate_1_s;
+    let (_, grad) = fit.ln_stress_and_gradient(rate);
+    let response = |torque: bool| -> (f64, f64) {
+        let scaled: Vec<Point> = points
+            .iter()
+            .map(|p| match *p {
+                Point::Torque(mut tp) if torque => {
+                    tp.torque_n_m *= 1.0 + EPS;
+                    Point::Torque(tp)
+                }
+                Point::Axial(mut ap) if !torque => {
+                    ap.flow_m3_s *= 1.0 + EPS;
+                    Point::Axial(ap)
+                }
+                other => other,
+            })
+            .collect();
+        let dp = Data {
+            points: &scaled,
+            sigma: d.sigma.clone(),
+            ..data_of(setup, points, ceiling, &fit.law, fit.free[I_SLIP])
+        };
+        let (_, g1) = dp.normal_equations(&fit.th, &idx);
+        let mut rhs = [0.0; P];
+        for k in 0..idx.len() {
+            rhs[k] = g1[k] - g0[k];
+        }
+        let Some(step) = tube_fit::solve_spd(normal, rhs, idx.len()) else {
+            return (f64::INFINITY, f64::INFINITY);
+        };
+        let moved: f64 = idx
+            .iter()
+            .enumerate()
+            .map(|(k, &j)| grad[j] * step[k])
+            .sum();
+        let slip = idx
+            .iter()
+            .position(|&j| j == I_SLIP)
+            .map_or(0.0, |k| step[k] * 1e-3);
+        ((moved / EPS).abs(), (slip / EPS).abs())
+    };
+    let (t_value, t_slip) = response(true);
+    let (x_value, x_slip) = response(false);
+    let (st, sx) = (setup.torque_systematic_rel, setup.axial_systematic_rel);
+    (
+        (t_value * st).hypot(x_value * sx),
+        (t_slip * st).hypot(x_slip * sx),
     )
 }
 
-/// The chosen law of `fits`, with its drop count and coupling bound.
+/// The chosen law of `fits`, with its drop count, coupling bound and (a
+/// side's) calibration systematic.
 fn chosen_of(
     setup: &CouetteSetup,
     fits: &[FlowCurveFit],
@@ -683,6 +837,18 @@ fn chosen_of(
         .map(|p| coupling_of(setup, &chosen.law, p))
         .fold(0.0, f64::max);
     chosen.coupling_bound = as_stress_error(&chosen.law, worst);
+    let torque = kept
+        .iter()
+        .filter(|p| matches!(p, Point::Torque(_)))
+        .count();
+    chosen.systematic_rel = if torque == kept.len() {
+        setup.torque_systematic_rel
+    } else if torque == 0 {
+        setup.axial_systematic_rel
+    } else {
+        // Both sides' points: `fit_combined` finds each one's share.
+        0.0
+    };
     Some(chosen)
 }
 
@@ -758,7 +924,9 @@ fn agreement(t: &FlowCurveFit, x: &FlowCurveFit) -> Option<Agreement> {
             s[p][q] = cross(&t.cov, &ti, &evals_t[p].1, &evals_t[q].1)
                 + cross(&x.cov, &xi, &evals_x[p].1, &evals_x[q].1)
                 + t.coupling_bound.powi(2)
-                + x.coupling_bound.powi(2);
+                + x.coupling_bound.powi(2)
+                + t.systematic_rel.powi(2)
+                + x.systematic_rel.powi(2);
         }
     }
     // A covariance that is not finite or not positive definite (a law
@@ -792,6 +960,12 @@ fn cross(cov: &[[f64; P]; P], idx: &[usize], g: &[f64; P], h: &[f64; P]) -> f64 
     v
 }
 
+/// Whether a combined fit's slip coefficient is beyond 3 σ of none.
+fn slip_shows(c: &FlowCurveFit) -> bool {
+    c.slip_m_per_pa_s
+        .is_some_and(|(b, s)| s.is_finite() && s > 0.0 && b.abs() > 3.0 * s)
+}
+
 /// Analyse one interval's sweeps.
 pub fn analyse(
     torque_points: &[TorquePoint],
@@ -809,8 +983,16 @@ pub fn analyse(
     };
     let combined = match (&agreement, &torque, &axial) {
         (Some(ag), Some(t), Some(x)) if ag.agree() => fit_combined(setup, t, x),
-        (Some(_), _, _) => {
+        (Some(_), t, x) => {
             flags.push(Flag::MethodsDisagree);
+            // Why, if slip explains it: the combined fit's slip, as a
+            // diagnosis only (the value stays withheld: a settling mud or
+            // gas makes the sides disagree too).
+            if let (Some(t), Some(x)) = (t, x) {
+                if fit_combined(setup, t, x).is_some_and(|c| slip_shows(&c)) {
+                    flags.push(Flag::WallSlip);
+                }
+            }
             None
         }
         // Both fitted but one cannot be told well enough to compare (an
@@ -837,6 +1019,9 @@ pub fn analyse(
     };
     match &combined {
         Some(c) => {
+            if slip_shows(c) && !flags.contains(&Flag::WallSlip) {
+                flags.push(Flag::WallSlip);
+            }
             if c.misfit {
                 flags.push(Flag::ModelMisfit);
             }

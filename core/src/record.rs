@@ -106,6 +106,11 @@ pub enum Flag {
     /// smallest torque; the points are corrected along the line between
     /// the two zeros and carry half the move in their σ.
     TorqueZeroMoved,
+    /// Concentric station: the combined fit's wall-slip coefficient is
+    /// beyond 3σ of none (the two flows feel slip by different amounts).
+    /// With the methods agreeing, the value is the slip-corrected one;
+    /// with them disagreeing, the flag says slip would explain why.
+    WallSlip,
     /// No density could be computed (no level or mass change): none given.
     NoDensity,
     /// Strain gauge 19's zero could not be confirmed after the return (the
@@ -821,6 +826,13 @@ pub struct ConcentricFit {
     /// The decoupled relations' error bound, relative (0 with one flow at
     /// a time).
     pub coupling_bound: f64,
+    /// The instruments' calibration as a relative error of the stress
+    /// (`torque_accuracy_rel`, `flow_accuracy_rel`, `gradient_accuracy_rel`;
+    /// the combined fit's weighs the two sides'), in the σ at full size.
+    pub systematic_rel: f64,
+    /// The combined fit's wall-slip coefficient and its standard
+    /// uncertainty, m/(Pa·s) (a side alone cannot tell slip).
+    pub slip_m_per_pa_s: Option<(f64, f64)>,
 }
 
 /// The measurement of one concentric-station interval (report eqs

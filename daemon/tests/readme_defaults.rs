@@ -2,6 +2,7 @@
 //! sweep, `cargo bench -p rheo-core --bench sweep`) is what rheod uses when a
 //! config is silent: every key in the README's block must equal the default.
 
+use rheo_core::concentric::ConcentricConfig;
 use rheo_core::helical::HelicalConfig;
 use rheo_core::StationConfig;
 
@@ -83,7 +84,19 @@ fn the_readme_recommended_configuration_is_the_default() {
         helical,
         serde_json::to_value(HelicalConfig::default()).unwrap(),
     );
+    let concentric = t
+        .get("concentric")
+        .and_then(|v| v.as_table())
+        .expect("a [concentric] table");
+    let c = check(
+        "concentric",
+        concentric,
+        serde_json::to_value(ConcentricConfig::default()).unwrap(),
+    );
     // The sweep's keys are all there: steps, step length, settling; openings
-    // and point length.
-    assert!(m >= 5 && h >= 3, "{m} marsh keys, {h} helical keys");
+    // and point length; speeds, openings and point length.
+    assert!(
+        m >= 5 && h >= 3 && c >= 3,
+        "{m} marsh keys, {h} helical keys, {c} concentric keys"
+    );
 }

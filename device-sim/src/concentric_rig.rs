@@ -348,6 +348,16 @@ mod tests {
         }
     }
 
+    fn oil() -> Fluid {
+        Fluid::new(
+            Rheology::Newtonian {
+                viscosity_pa_s: 0.05,
+            },
+            900.0,
+            None,
+        )
+    }
+
     fn run(rig: &mut ConcentricRig, s: f64, slip: f64, stalled: bool) {
         for _ in 0..(s / 0.02) as usize {
             rig.step(0.02, 300e3, slip, stalled);
@@ -357,13 +367,7 @@ mod tests {
     /// The flow the rig settles to balances the line: gap plus valve.
     #[test]
     fn the_flow_balances_the_line_pressure() {
-        let oil = Fluid::new(
-            Rheology::Newtonian {
-                viscosity_pa_s: 0.05,
-            },
-            900.0,
-            None,
-        );
+        let oil = oil();
         let mut rig = ConcentricRig::new(spec(), &oil);
         rig.set_opening(50.0);
         run(&mut rig, 10.0, 0.0, false);
@@ -384,13 +388,7 @@ mod tests {
     /// turning rotor reads the fluid's torque.
     #[test]
     fn a_stalled_motor_reads_no_speed_and_its_limit_torque() {
-        let oil = Fluid::new(
-            Rheology::Newtonian {
-                viscosity_pa_s: 0.05,
-            },
-            900.0,
-            None,
-        );
+        let oil = oil();
         let mut rig = ConcentricRig::new(spec(), &oil);
         rig.set_opening(0.0);
         rig.set_speed(20.0);

@@ -96,14 +96,19 @@ fn three_muds_give_their_viscosity_within_its_uncertainty() {
             assert!(h.faults().is_empty(), "{name}: {:?}", h.faults());
             for r in &rs {
                 assert!(r.error.is_none(), "{name}: {r:?}");
-                // The zero took the static head off: ρ g L within 1 %.
+                // The zero read the static head, ρ g L, give or take the
+                // gauges' gain errors at line pressure (0.05 % of 300 kPa
+                // each), which it takes off every point with the head.
                 let head = scene.fluid.density_kg_m3 * 9.81 * 0.1;
                 let z = r.head_zero_pa.unwrap();
-                assert!((z / head - 1.0).abs() < 0.01, "{name}: head {z} vs {head}");
+                assert!((z - head).abs() < 600.0, "{name}: head {z} vs {head}");
                 if let Some(f) = &r.combined_fit {
                     assert_eq!(f.model, model, "{name} seed {seed}: {r:?}");
                     combined += 1;
                 }
+                // No slip in these muds: none is reported, although the
+                // sides' gain errors differ (the slip's σ carries them).
+                assert!(!r.flags.contains(&Flag::WallSlip), "{name}: {r:?}");
                 total += 1;
             }
             let (s, c) = judge(&scene, &rs);
@@ -112,8 +117,11 @@ fn three_muds_give_their_viscosity_within_its_uncertainty() {
         }
         eprintln!("{name}: {combined}/{total} combined, {close}/{stated} within 2σ");
         assert!(combined * 3 >= total * 2, "{name}: {combined} of {total}");
+        // The transmitters' gain errors are drawn from their classes: with
+        // the station's accuracy terms in σ, 60 of 60 such values were within
+        // 2σ (10 seeds); without them 47 of 53, |z| up to 3.5.
         assert!(
-            close * 10 >= stated * 8,
+            close * 10 >= stated * 9,
             "{name}: {close} of {stated} within 2σ"
         );
     }
@@ -200,20 +208,34 @@ fn a_silent_transducer_and_an_overpressure_trip() {
     );
 }
 
-/// Slip at the walls: the torques and the flux see it differently. The
-/// station flags most intervals `methods_disagree` and states no value
-/// beyond its uncertainty.
+/// Slip at the walls: the flux feels it about three times as much as the
+/// rotation. Strong slip (0.4 mm/(Pa·s)): every interval is called
+/// `methods_disagree` with `wall_slip` as the reason, and no value is given
+/// (before the combined fit had a slip term, 2 of 20 such intervals passed
+/// the agreement and stated values 0.9 % low with |z| up to 7.5). Light slip
+/// (0.1 mm/(Pa·s)): the values given are the slip-corrected ones, within
+/// their σ.
 #[test]
 fn wall_slip_is_flagged_not_reported() {
     let scene = Scene::load("concentric-wall-slip").unwrap();
     let mut h = harness(&scene);
     let rs = intervals(&mut h, 4);
-    let flagged = rs
-        .iter()
-        .filter(|r| r.flags.contains(&Flag::MethodsDisagree))
-        .count();
-    assert!(flagged >= 3, "{flagged} of 4 flagged: {rs:?}");
-    judge(&scene, &rs);
+    for r in &rs {
+        assert!(
+            r.flags.contains(&Flag::MethodsDisagree) && r.flags.contains(&Flag::WallSlip),
+            "{r:?}"
+        );
+        assert!(r.viscosity_pa_s.is_none(), "{r:?}");
+    }
+    let mut light = Scene::load("concentric-mud").unwrap();
+    light.faults = vec![fault_at(FaultKind::WallSlip(1e-4), 0.0)];
+    let mut h = harness(&light);
+    let rs = intervals(&mut h, 4);
+    let (stated, _) = judge(&light, &rs);
+    assert!(
+        stated >= 3,
+        "{stated} of 4 light-slip intervals gave a value"
+    );
 }
 
 /// CT2's zero drifting: the zero before the speed sweep and the one read

@@ -42,6 +42,9 @@ pub fn setup(density: f64) -> CouetteSetup {
         density_kg_m3: density,
         reference_shear_rate_1_s: REFERENCE_RATE_1_S,
         max_n_std: 0.1,
+        // The sweeps here are drawn with no calibration error.
+        torque_systematic_rel: 0.0,
+        axial_systematic_rel: 0.0,
     }
 }
 
