@@ -168,10 +168,11 @@ impl Default for ConcentricConfig {
             speeds_rad_s: vec![3.0, 8.0, 20.0, 50.0],
             flow_openings_pct: vec![100.0, 50.0, 25.0, 12.0],
             // The station bench (docs/concentric-station.csv): with the
-            // transmitters' calibration in σ, longer points buy no accuracy
-            // on the sim's rig, but 2-s points let a slipping mud through
-            // (values |z| up to 6.8 in 4 of 30 intervals); 4-s points
-            // caught every one.
+            // transmitters' calibration in σ, longer points or more of them
+            // buy little on the sim's rig (p95 0.17–0.48 % from a 56-s to a
+            // 203-s interval, every value within 3σ); 4-s points, a 75-s
+            // interval, give p95 0.23–0.32 % on the three muds. 2-s points
+            // are as honest and a fifth shorter.
             point_s: 4.0,
             steady_window_s: 1.5,
             steady_rel_tol: 3e-3,

@@ -43,8 +43,11 @@
 //!   data cannot fix) gives no statistic: the torque's value (else the
 //!   flux's) is given, flagged `methods_unchecked`.
 //! - **Combined.** When they agree, one law is fitted to both sets of
-//!   points at once (chosen by the same rule); its viscosity at the
-//!   reference shear rate is the station's value. When they disagree
+//!   points at once (chosen by the same rule), with Mooney's wall-slip
+//!   coefficient free: the two flows feel slip by different amounts, so
+//!   together they tell it from the viscosity (`wall_slip` beyond 3σ of
+//!   none); its viscosity at the reference shear rate is the station's
+//!   value, its σ with each side's calibration by the fit's response. When they disagree
 //!   nothing is combined and no viscosity is given (`methods_disagree`):
 //!   wall slip buys speed and flux by different amounts, a settling mud
 //!   changes between the sweeps, gas changes the flux a meter reads; any

@@ -500,32 +500,7 @@ fn the_status_page_renders_in_headless_chromium() {
     let shot = artefacts.join("status-page.png");
     let _ = std::fs::remove_file(&shot);
     let url = format!("http://{addr}/");
-    // --timeout: the page keeps an event stream open, so "loaded" never
-    // comes; give its scripts 5 s to fetch /status and /measurements.
-    let chromium = |extra: &[&str]| {
-        let out = Command::new("chromium")
-            .args([
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-dev-shm-usage",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--hide-scrollbars",
-                "--window-size=1280,760",
-                "--timeout=5000",
-            ])
-            .args(extra)
-            .arg(&url)
-            .output()
-            .expect("chromium runs");
-        assert!(
-            out.status.success(),
-            "chromium: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8_lossy(&out.stdout).into_owned()
-    };
+    let chromium = |extra: &[&str]| headless(&url, extra);
     let dom = chromium(&["--dump-dom"]);
     // What the scripts filled in, not the template: the station cards with
     // their phase, and values in the mud engineer's units.
@@ -566,6 +541,34 @@ fn the_status_page_renders_in_headless_chromium() {
         },
         shot.display()
     );
+}
+
+/// Headless Chromium on `url` with `extra` options; its stdout. The page
+/// keeps an event stream open, so "loaded" never comes: `--timeout` gives
+/// its scripts 5 s to fetch /status and /measurements.
+fn headless(url: &str, extra: &[&str]) -> String {
+    let out = Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-dev-shm-usage",
+            "--no-first-run",
+            "--disable-background-networking",
+            "--hide-scrollbars",
+            "--window-size=1280,760",
+            "--timeout=5000",
+        ])
+        .args(extra)
+        .arg(url)
+        .output()
+        .expect("chromium runs");
+    assert!(
+        out.status.success(),
+        "chromium: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
 /// Open an `/events` stream and read its status line; the socket stays open.
@@ -1327,21 +1330,7 @@ fn a_concentric_station_on_status_and_the_page() {
     if tool("chromium", "--version").is_none() {
         return;
     }
-    let out = Command::new("chromium")
-        .args([
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-dev-shm-usage",
-            "--no-first-run",
-            "--disable-background-networking",
-            "--timeout=5000",
-            "--dump-dom",
-        ])
-        .arg(format!("http://{addr}/"))
-        .output()
-        .expect("chromium runs");
-    let dom = String::from_utf8_lossy(&out.stdout);
+    let dom = headless(&format!("http://{addr}/"), &["--dump-dom"]);
     for text in [
         "data-station=\"concentric-1\"",
         "from the torque (eq 2.9)",
