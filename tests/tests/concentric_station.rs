@@ -281,4 +281,17 @@ fn a_concentric_table_is_configured_and_checked() {
     ] {
         assert!(keys.contains(&k), "{k} not in {keys:?}");
     }
+    // The WITS0 feed knows it by name, and that it measures no density.
+    let wits = format!(
+        "{text}[wits]\nport = \"/dev/ttyS0\"\n[wits.stations.c1]\nsample_location = \"PIT1\"\n"
+    );
+    rheo_core::config::check::check(&wits).unwrap();
+    let density = format!("{wits}density_item = \"0132\"\n");
+    let problems = rheo_core::config::check::check(&density).unwrap_err();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.key == "wits.stations.c1.density_item"),
+        "{problems:?}"
+    );
 }

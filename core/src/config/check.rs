@@ -374,7 +374,13 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
         // WITS0's per-station choices: one density item and one sample
         // location per station on the port.
         let marsh: Vec<&str> = cfg.marsh.iter().map(|m| m.name.as_str()).collect();
-        let helical: Vec<&str> = cfg.helical.iter().map(|h| h.name.as_str()).collect();
+        // The stations that measure no density: helical and concentric.
+        let helical: Vec<&str> = cfg
+            .helical
+            .iter()
+            .map(|h| h.name.as_str())
+            .chain(cfg.concentric.iter().map(|c| c.name.as_str()))
+            .collect();
         for (key, reason) in crate::export::wits::station_problems(w, &marsh, &helical) {
             p(key, reason);
         }

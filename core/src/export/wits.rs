@@ -229,12 +229,14 @@ pub fn temperature_item(station: &str, helical: bool, cfg: &WitsConfig) -> Tempe
 /// What is wrong with `cfg`'s per-station choices for these stations, as
 /// `(key path, reason)`: a table for no station, a sample location that is
 /// not 1 to 8 printable ASCII characters, two stations with one location or
-/// one density item, a density item for a helical station.
+/// one density item, a density item for a station that measures none
+/// (`no_density`: the helical and concentric stations).
 pub fn station_problems(
     cfg: &WitsConfig,
     marsh: &[&str],
-    helical: &[&str],
+    no_density: &[&str],
 ) -> Vec<(String, String)> {
+    let helical = no_density;
     let mut out = Vec::new();
     let at = |name: &str, key: &str| format!("wits.stations.{name}.{key}");
     for (name, s) in &cfg.stations {
@@ -260,7 +262,8 @@ pub fn station_problems(
         {
             out.push((
                 at(name, "density_item"),
-                "a helical station measures no density: leave density_item out".into(),
+                "a helical or concentric station measures no density: leave density_item out"
+                    .into(),
             ));
         }
     }
