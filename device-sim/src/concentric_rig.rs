@@ -22,10 +22,13 @@
 //! # Dynamics, and what is left out
 //!
 //! The motor's speed follows its setpoint with a first-order lag; CCV6
-//! strokes at a fixed speed. The flow is solved (a few tens of shots of
-//! the coupled solver, ~0.1 s) only for the state the actuators are headed
-//! to, not at each 20 ms step: torque, flux and gradient relax towards
-//! that equilibrium with `settle_s`. The transient between two steady
+//! strokes at a fixed speed. The flow is solved only for the state the
+//! actuators are headed to, by a bisection on `G` that takes one step (one
+//! coupled solve, a few ms) per 20-ms physics step, so the plant's bus is
+//! never held up by a solve (a whole one at once, ~0.1 s natively, held a
+//! slow VM's rig silent past the station's 1 s): torque, flux and gradient
+//! relax towards the estimate with `settle_s`, which converges within
+//! 48 steps (1 s). The transient between two steady
 //! points is therefore not a solved flow, only a smooth one; the station
 //! measures at steady points, waits for steadiness, and never reads a
 //! transient as a point. The shaft's inertia, bearing friction and end
@@ -158,6 +161,20 @@ impl Key {
     }
 }
 
+/// Bisection steps of a solve: 2⁻⁴⁸ of the bracket in `ln G`.
+const SOLVE_STEPS: u32 = 48;
+
+/// A solve of the equilibrium in progress: its bracket on `G`, the steps
+/// taken, the best estimate so far.
+#[derive(Debug, Clone, Copy)]
+struct Solve {
+    key: Key,
+    lo: f64,
+    hi: f64,
+    steps: u32,
+    best: Equilibrium,
+}
+
 /// True state of the concentric rig.
 #[derive(Debug, Clone)]
 pub struct ConcentricRig {
@@ -183,7 +200,8 @@ pub struct ConcentricRig {
     pub p4_pa: f64,
     /// The rotor is blocked now (`motor_stall`).
     pub stalled: bool,
-    solved: Option<(Key, Equilibrium)>,
+    /// The equilibrium being solved (or solved) for the actuators' targets.
+    solve: Option<Solve>,
 }
 
 impl ConcentricRig {
@@ -202,7 +220,7 @@ impl ConcentricRig {
             p3_pa: 0.0,
             p4_pa: 0.0,
             stalled: false,
-            solved: None,
+            solve: None,
         }
     }
 
@@ -234,56 +252,63 @@ impl ConcentricRig {
         };
     }
 
-    /// The flow's equilibrium for a speed, an opening and the walls' slip.
-    fn equilibrium(&self, key: &Key) -> Equilibrium {
-        let rho_g = self.fluid.density_kg_m3 * G_M_S2;
-        let l = self.spec.tap_length_m;
+    /// Start solving the flow's equilibrium for a speed, an opening and
+    /// the walls' slip: at once when nothing flows (one solve of the
+    /// rotation), else a bisection on `ln G` that [`ConcentricRig::advance`]
+    /// takes one step of per physics step.
+    fn start(&self, key: Key) -> Solve {
         let gap = self.spec.gap(key.slip_m_per_pa_s);
-        let w = key.omega_rad_s;
-        let s = key.opening_pct / 100.0;
-        let drive_pa = key.line_pa - rho_g * l;
-        let at = |grad: f64| helical_flow(&self.fluid, &gap, w, grad);
         let still = Equilibrium {
-            torque_n_m: at(0.0).map_or(0.0, |f| f.torque_n_m),
+            torque_n_m: helical_flow(&self.fluid, &gap, key.omega_rad_s, 0.0)
+                .map_or(0.0, |f| f.torque_n_m),
             flow_m3_s: 0.0,
             gradient_pa_m: 0.0,
         };
-        if s <= 0.0 || drive_pa <= 0.0 {
-            return still;
+        let drive_pa = self.drive_pa(&key);
+        let flows = key.opening_pct > 0.0 && drive_pa > 0.0;
+        Solve {
+            key,
+            lo: 1e-3,
+            hi: drive_pa / self.spec.tap_length_m,
+            steps: if flows { 0 } else { SOLVE_STEPS },
+            best: still,
         }
-        let r = self.spec.valve_resistance_pa_s2_m6;
-        // The drop in excess of the drive at gradient G: rises with G.
-        let excess = |grad: f64| -> Option<(f64, f64, f64)> {
-            let f = at(grad)?;
-            let valve = r * (f.flow_m3_s / s).powi(2);
-            Some((grad * l + valve - drive_pa, f.flow_m3_s, f.torque_n_m))
-        };
-        let (mut lo, mut hi) = (1e-3_f64, drive_pa / l);
-        let mut best = None;
-        for _ in 0..48 {
-            let mid = (lo * hi).sqrt();
-            match excess(mid) {
-                Some((e, q, t)) => {
-                    best = Some((mid, q, t));
-                    if e < 0.0 {
-                        lo = mid;
-                    } else {
-                        hi = mid;
-                    }
+    }
+
+    /// The line's pressure less the static head between the taps, Pa.
+    fn drive_pa(&self, key: &Key) -> f64 {
+        key.line_pa - self.fluid.density_kg_m3 * G_M_S2 * self.spec.tap_length_m
+    }
+
+    /// One bisection step of `solve`: the gradient where the gap's drop
+    /// and CCV6's, `G L + R (Q/s)²`, meet the drive.
+    fn advance(&self, solve: &mut Solve) {
+        if solve.steps >= SOLVE_STEPS {
+            return;
+        }
+        let key = solve.key;
+        let gap = self.spec.gap(key.slip_m_per_pa_s);
+        let s = key.opening_pct / 100.0;
+        let mid = (solve.lo * solve.hi).sqrt();
+        match helical_flow(&self.fluid, &gap, key.omega_rad_s, mid) {
+            Some(f) => {
+                let valve = self.spec.valve_resistance_pa_s2_m6 * (f.flow_m3_s / s).powi(2);
+                if mid * self.spec.tap_length_m + valve < self.drive_pa(&key) {
+                    solve.lo = mid;
+                } else {
+                    solve.hi = mid;
                 }
-                None => break,
+                solve.best = Equilibrium {
+                    torque_n_m: f.torque_n_m,
+                    flow_m3_s: f.flow_m3_s,
+                    gradient_pa_m: mid,
+                };
+                solve.steps += 1;
+                if solve.hi / solve.lo - 1.0 < 1e-9 {
+                    solve.steps = SOLVE_STEPS;
+                }
             }
-            if hi / lo - 1.0 < 1e-9 {
-                break;
-            }
-        }
-        match best {
-            Some((grad, q, t)) => Equilibrium {
-                torque_n_m: t,
-                flow_m3_s: q,
-                gradient_pa_m: grad,
-            },
-            None => still,
+            None => solve.steps = SOLVE_STEPS,
         }
     }
 
@@ -307,14 +332,15 @@ impl ConcentricRig {
             line_pa,
             fluid_mark: self.fluid.apparent_viscosity_pa_s(100.0),
         };
-        let eq = match self.solved {
-            Some((k, e)) if k.near(&key) => e,
-            _ => {
-                let e = self.equilibrium(&key);
-                self.solved = Some((key, e));
-                e
-            }
+        // A new target starts a solve; each step takes one bisection step
+        // of it (a few ms), so the plant never stalls its bus for a solve.
+        let mut solve = match self.solve.take() {
+            Some(sv) if sv.key.near(&key) => sv,
+            _ => self.start(key),
         };
+        self.advance(&mut solve);
+        let eq = solve.best;
+        self.solve = Some(solve);
         let a = 1.0 - (-dt_s / self.spec.settle_s).exp();
         self.flow_m3_s += a * (eq.flow_m3_s - self.flow_m3_s);
         self.gradient_pa_m += a * (eq.gradient_pa_m - self.gradient_pa_m);
