@@ -169,10 +169,10 @@ impl Default for ConcentricConfig {
             flow_openings_pct: vec![100.0, 50.0, 25.0, 12.0],
             // The station bench (docs/concentric-station.csv): with the
             // transmitters' calibration in σ, longer points or more of them
-            // buy little on the sim's rig (p95 0.17–0.48 % from a 56-s to a
-            // 203-s interval, every value within 3σ); 4-s points, a 75-s
-            // interval, give p95 0.23–0.32 % on the three muds. 2-s points
-            // are as honest and a fifth shorter.
+            // buy little on the sim's rig (p95 0.16–0.56 % from a 57-s to a
+            // 205-s interval, every value within 2.8σ); 4-s points, a 75-s
+            // interval, give p95 0.24–0.32 % on the three muds. 2-s points
+            // are as honest and a quarter shorter.
             point_s: 4.0,
             steady_window_s: 1.5,
             steady_rel_tol: 3e-3,
