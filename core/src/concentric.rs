@@ -269,6 +269,17 @@ impl ConcentricConfig {
         if self.speed_tolerance_rel >= 0.5 {
             errs.push(bad("speed_tolerance_rel", "must be below 0.5"));
         }
+        // A step is steady only once its window has filled after the
+        // actuators arrived: a shorter timeout skips every step.
+        if self.step_timeout_s.is_finite()
+            && self.steady_window_s.is_finite()
+            && self.step_timeout_s <= self.steady_window_s
+        {
+            errs.push(bad(
+                "step_timeout_s",
+                "must be longer than steady_window_s (no step could settle)",
+            ));
+        }
         for (f, v) in [
             ("torque_repeatability_rel", self.torque_repeatability_rel),
             ("flow_repeatability_rel", self.flow_repeatability_rel),
@@ -357,7 +368,8 @@ impl ConcentricConfig {
             reference_shear_rate_1_s: self.reference_shear_rate_1_s,
             max_n_std: self.max_n_std,
             torque_systematic_rel: self.torque_accuracy_rel,
-            axial_systematic_rel: self.flow_accuracy_rel.hypot(self.gradient_accuracy_rel),
+            flow_systematic_rel: self.flow_accuracy_rel,
+            gradient_systematic_rel: self.gradient_accuracy_rel,
         }
     }
 }
@@ -821,7 +833,7 @@ impl ConcentricStation {
                 },
                 msg,
             );
-        } else if cmd == 0.0 && reported.abs() > tol * self.cfg.speeds_rad_s[0] {
+        } else if cmd == 0.0 && reported.abs() > self.stopped_rad_s() {
             let msg = format!("CM1 commanded to stop but turns at {reported:.3} rad/s");
             self.trip(
                 now,
@@ -1012,6 +1024,18 @@ impl ConcentricStation {
         }
     }
 
+    /// Below this CM1 counts as stopped: the speed tolerance of the
+    /// slowest speed of the sweep, whatever the list's order.
+    fn stopped_rad_s(&self) -> f64 {
+        let slowest = self
+            .cfg
+            .speeds_rad_s
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        self.cfg.speed_tolerance_rel * slowest
+    }
+
     /// Whether the actuators report the step's targets.
     fn arrived(&self, step: Step) -> bool {
         let (speed, opening) = step.targets();
@@ -1020,7 +1044,7 @@ impl ConcentricStation {
             if speed > 0.0 {
                 (r - speed).abs() <= tol * speed
             } else {
-                r.abs() <= tol * self.cfg.speeds_rad_s[0]
+                r.abs() <= self.stopped_rad_s()
             }
         });
         let valve_ok = self
@@ -1158,18 +1182,18 @@ impl ConcentricStation {
             return;
         };
         let from = i.current().phase();
+        // Without a zero no point can be taken: the interval ends here, in
+        // the zero's phase (the next interval's change is from it).
+        if i.zero.is_none() || i.step + 1 >= i.plan.len() {
+            self.finish_interval(now);
+            return;
+        }
         i.step += 1;
         i.step_since = now;
         i.point = None;
         i.arrived = false;
         i.windows.0.clear();
         i.windows.1.clear();
-        // Without a zero no point can be taken: the interval ends here.
-        let no_zero = i.zero.is_none();
-        if i.step >= i.plan.len() || no_zero {
-            self.finish_interval(now);
-            return;
-        }
         let step = i.current();
         let to = step.phase();
         if from != to {
@@ -1312,6 +1336,13 @@ impl ConcentricJob {
     /// The station that measured it.
     pub fn station(&self) -> &str {
         &self.record.station
+    }
+
+    /// The interval's record without its fits (its points, zero and
+    /// flags): what a shell reports, with an `error`, should the analysis
+    /// not return.
+    pub fn unanalysed(&self) -> ConcentricRecord {
+        self.record.clone()
     }
 
     /// The interval's record with its fits, agreement, combined value and

@@ -115,10 +115,20 @@ pub struct CouetteSetup {
     /// torque length's), a relative error of the stress shared by every
     /// torque point: 0 when the points' σ is all there is.
     pub torque_systematic_rel: f64,
-    /// The axial side's (the flow meter's accuracy and the gradient's), a
-    /// relative error of the stress at a given rate shared by every axial
-    /// point.
-    pub axial_systematic_rel: f64,
+    /// The flow meter's calibration, a relative error of every axial
+    /// point's flux.
+    pub flow_systematic_rel: f64,
+    /// The gradient's calibration (the gauges' gain on the span, the taps'
+    /// distance), a relative error of every axial point's gradient.
+    pub gradient_systematic_rel: f64,
+}
+
+/// Which instrument's calibration a scale perturbation stands for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Scaled {
+    Torque,
+    Flow,
+    Gradient,
 }
 
 /// A point a side's fit sees: its kind, its σ for the current pass.
@@ -777,19 +787,23 @@ fn calibration_share(
     let (normal, g0) = d.normal_equations(&fit.th, &idx);
     let rate = setup.reference_shear_rate_1_s;
     let (_, grad) = fit.ln_stress_and_gradient(rate);
-    let response = |torque: bool| -> (f64, f64) {
+    let response = |what: Scaled| -> (f64, f64) {
         let scaled: Vec<Point> = points
             .iter()
-            .map(|p| match *p {
-                Point::Torque(mut tp) if torque => {
+            .map(|p| match (*p, what) {
+                (Point::Torque(mut tp), Scaled::Torque) => {
                     tp.torque_n_m *= 1.0 + EPS;
                     Point::Torque(tp)
                 }
-                Point::Axial(mut ap) if !torque => {
+                (Point::Axial(mut ap), Scaled::Flow) => {
                     ap.flow_m3_s *= 1.0 + EPS;
                     Point::Axial(ap)
                 }
-                other => other,
+                (Point::Axial(mut ap), Scaled::Gradient) => {
+                    ap.gradient_pa_m *= 1.0 + EPS;
+                    Point::Axial(ap)
+                }
+                (other, _) => other,
             })
             .collect();
         let dp = Data {
@@ -816,13 +830,18 @@ fn calibration_share(
             .map_or(0.0, |k| step[k] * 1e-3);
         ((moved / EPS).abs(), (slip / EPS).abs())
     };
-    let (t_value, t_slip) = response(true);
-    let (x_value, x_slip) = response(false);
-    let (st, sx) = (setup.torque_systematic_rel, setup.axial_systematic_rel);
-    (
-        (t_value * st).hypot(x_value * sx),
-        (t_slip * st).hypot(x_slip * sx),
-    )
+    let mut value = 0.0f64;
+    let mut slip = 0.0f64;
+    for (what, sys) in [
+        (Scaled::Torque, setup.torque_systematic_rel),
+        (Scaled::Flow, setup.flow_systematic_rel),
+        (Scaled::Gradient, setup.gradient_systematic_rel),
+    ] {
+        let (v, b) = response(what);
+        value = value.hypot(v * sys);
+        slip = slip.hypot(b * sys);
+    }
+    (value, slip)
 }
 
 /// The chosen law of `fits`, with its drop count, coupling bound and (a
@@ -847,7 +866,12 @@ fn chosen_of(
     chosen.systematic_rel = if torque == kept.len() {
         setup.torque_systematic_rel
     } else if torque == 0 {
-        setup.axial_systematic_rel
+        // At full size (a flux error moves the stress at a given rate by
+        // n times itself, the gradient's by itself): conservative for a
+        // shear-thinning mud.
+        setup
+            .flow_systematic_rel
+            .hypot(setup.gradient_systematic_rel)
     } else {
         // Both sides' points: `fit_combined` finds each one's share.
         0.0

@@ -742,10 +742,20 @@ impl Analyses {
             // The real time the fits took, not tokio's (paused in a
             // paced demo).
             let t0 = std::time::Instant::now();
-            let station = job.station().to_string();
-            let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.analyse()))
-                .map(|r| (Box::new(r), t0.elapsed()))
-                .map_err(|_| format!("the analysis of {station}'s interval panicked"));
+            // A panic in the fits must not lose the interval: its points,
+            // zero and flags are reported, with the error.
+            let fallback = job.unanalysed();
+            let out = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| job.analyse()))
+            {
+                Ok(r) => Ok((Box::new(r), t0.elapsed())),
+                Err(_) => {
+                    tracing::error!(station = %fallback.station, interval = fallback.interval, "the analysis panicked; the interval is reported without fits");
+                    let mut r = fallback;
+                    r.error =
+                        Some("the analysis failed (a panic in the fits): no flow curve".into());
+                    Ok((Box::new(r), t0.elapsed()))
+                }
+            };
             // The loop has stopped only after every pending one came back.
             let _ = tx.send(out);
         });

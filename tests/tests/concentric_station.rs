@@ -127,6 +127,28 @@ fn three_muds_give_their_viscosity_within_its_uncertainty() {
     }
 }
 
+/// The sweep's speeds in any order measure the same, with the zero read at
+/// rest (CM1 counts as stopped below the slowest speed's tolerance, not the
+/// first's: with a descending list that was 2.5 rad/s).
+#[test]
+fn speeds_in_descending_order_measure_the_same() {
+    let scene = Scene::load("concentric-oil").unwrap();
+    let mut cfg = concentric_config_for(&scene, 0);
+    cfg.speeds_rad_s.reverse();
+    let st = ConcentricStation::new(cfg, Duration::ZERO).unwrap();
+    let set = StationSet::from_stations(vec![AnyStation::Concentric(Box::new(st))]).unwrap();
+    let mut h = Harness::with_stations(&scene, set).unwrap();
+    h.command(OperatorCommand::Start);
+    let rs = intervals(&mut h, 2);
+    assert!(h.faults().is_empty(), "{:?}", h.faults());
+    let (stated, _) = judge(&scene, &rs);
+    assert_eq!(stated, 2, "{rs:?}");
+    for r in &rs {
+        // The zero was read with the rotor at rest.
+        assert!(r.torque_zero_n_m.unwrap().abs() < 1e-5, "{r:?}");
+    }
+}
+
 /// A blocked rotor: CM1 reads nothing while told to turn. The station trips
 /// `motor_stall` within the ramp allowance (and a report) of the stall
 /// showing, and the rig's drive is told to stop with CCV6 open.
@@ -271,13 +293,15 @@ fn a_concentric_table_is_configured_and_checked() {
     let set = cfg.stations(Duration::ZERO).unwrap();
     assert!(matches!(set.stations()[0], AnyStation::Concentric(_)));
     let bad = "interface = \"vcan0\"\n[[concentric]]\nname = \"c1\"\nslot = 2\n\
-               inner_radius_m = 0.03\nspeeds_rad_s = [1.0, 2.0]\ntorque_max_n_m = -1.0\n";
+               inner_radius_m = 0.03\nspeeds_rad_s = [1.0, 2.0]\ntorque_max_n_m = -1.0\n\
+               step_timeout_s = 1.0\n";
     let problems = rheo_core::config::check::check(bad).unwrap_err();
     let keys: Vec<&str> = problems.iter().map(|p| p.key.as_str()).collect();
     for k in [
         "concentric[0].inner_radius_m",
         "concentric[0].speeds_rad_s",
         "concentric[0].torque_max_n_m",
+        "concentric[0].step_timeout_s",
     ] {
         assert!(keys.contains(&k), "{k} not in {keys:?}");
     }

@@ -44,7 +44,8 @@ pub fn setup(density: f64) -> CouetteSetup {
         max_n_std: 0.1,
         // The sweeps here are drawn with no calibration error.
         torque_systematic_rel: 0.0,
-        axial_systematic_rel: 0.0,
+        flow_systematic_rel: 0.0,
+        gradient_systematic_rel: 0.0,
     }
 }
 
