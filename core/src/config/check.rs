@@ -385,6 +385,30 @@ fn problems_except(cfg: &RunConfig, skipped: &[String]) -> Vec<Problem> {
             p(key, reason);
         }
     }
+    if let Some(m) = &cfg.mqtt {
+        let stations: Vec<(&str, String)> = cfg
+            .marsh
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.name.as_str(), format!("marsh[{i}]")))
+            .chain(
+                cfg.helical
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| (s.name.as_str(), format!("helical[{i}]"))),
+            )
+            .chain(
+                cfg.concentric
+                    .iter()
+                    .enumerate()
+                    .map(|(i, s)| (s.name.as_str(), format!("concentric[{i}]"))),
+            )
+            .filter(|(_, at)| !skipped.contains(at))
+            .collect();
+        for (key, reason) in super::mqtt::problems(m, &stations) {
+            p(key, reason);
+        }
+    }
     if let Some(d) = &cfg.data_dir {
         if let Some(reason) = data_dir_path_problem(d) {
             p("data_dir".into(), reason);

@@ -1,5 +1,5 @@
 //! The `rheod run` configuration file as types: the stations, the data
-//! directory, `[http]`, `[store]` and `[wits]`. Parsed once, by
+//! directory, `[http]`, `[store]`, `[wits]` and `[mqtt]`. Parsed once, by
 //! [`RunConfig::parse`] (through [`super::check::check`], the one
 //! validator); what is typed here is not parsed again downstream (the HTTP
 //! bind address is a [`SocketAddr`], or `None` for `"off"`).
@@ -7,6 +7,7 @@
 //! Pure: the file is read, and `$STATE_DIRECTORY` consulted, by rheod's
 //! `config` module.
 
+use super::mqtt::MqttConfig;
 use super::station::{ConfigError, StationConfig};
 use crate::concentric::{ConcentricConfig, ConcentricError, ConcentricStation};
 use crate::export::wits::WitsConfig;
@@ -61,6 +62,10 @@ pub struct RunConfig {
     /// The WITS0 serial feed (none without this table).
     #[serde(default)]
     pub wits: Option<WitsConfig>,
+    /// The fleet publisher: every stored record to an MQTT broker as
+    /// Sparkplug B (none without this table).
+    #[serde(default)]
+    pub mqtt: Option<MqttConfig>,
 }
 
 fn yes() -> bool {

@@ -11,7 +11,9 @@
 //!   [`crate::export::wits`]) tables;
 //! - [`check`]: every problem of a file's text at once, each with its key
 //!   path, found by the deserializer itself (`serde_path_to_error`);
-//! - [`hosts`]: what an `http.allowed_hosts` entry may be.
+//! - [`hosts`]: what an `http.allowed_hosts` entry may be;
+//! - [`mqtt`]: the fleet publisher's `[mqtt]` ([`MqttConfig`], the broker's
+//!   URL parsed once into [`mqtt::BrokerUrl`]).
 //!
 //! What it must not do: read the file, the environment or the clock (rheod's
 //! `config` module reads the file and `$STATE_DIRECTORY`; its
@@ -22,8 +24,10 @@
 pub mod check;
 pub mod file;
 pub mod hosts;
+pub mod mqtt;
 pub mod station;
 
 pub use crate::export::wits::WitsConfig;
 pub use file::{HttpConfig, RunConfig, RunConfigError, StoreConfig};
+pub use mqtt::MqttConfig;
 pub use station::*;
