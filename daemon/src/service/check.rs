@@ -2,8 +2,8 @@
 //! pure half, every problem of the file's text with its key path, is
 //! [`rheo_core::config::check`] (re-exported here: [`check`], [`problems`],
 //! [`Problem`]); this module adds what only the file system shows: the data
-//! directory ([`data_dir_problem`]) and the token file
-//! ([`environment_problems`]).
+//! directory ([`data_dir_problem`]), the token file, and `[mqtt]`'s password
+//! and TLS files ([`environment_problems`]).
 
 use crate::config::{RunConfig, RunConfigExt as _};
 pub use rheo_core::config::check::{check, data_dir_path_problem, problems, Problem};
@@ -68,6 +68,15 @@ pub fn environment_problems(cfg: &RunConfig) -> Vec<Problem> {
                 key: "http.token_file".into(),
                 reason: e.strip_prefix("http.token_file ").unwrap_or(&e).to_string(),
             });
+        }
+    }
+    if let Some(m) = &cfg.mqtt {
+        if let Err(problems) = super::fleet::load_credentials(m) {
+            out.extend(
+                problems
+                    .into_iter()
+                    .map(|(key, reason)| Problem { key, reason }),
+            );
         }
     }
     out

@@ -647,6 +647,7 @@ pub fn status_json(st: &Status, ready: bool, now: f64) -> StatusView<'_> {
             fault: st.store_fault.as_deref(),
             pending: st.store_pending,
         },
+        mqtt: st.fleet.as_ref(),
     }
 }
 
@@ -662,6 +663,9 @@ pub struct StatusView<'a> {
     started_unix_s: f64,
     stations: Vec<StationView<'a>>,
     store: StoreView<'a>,
+    /// The fleet publisher, with `[mqtt]`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    mqtt: Option<&'a super::sink::FleetStatus>,
 }
 
 #[derive(Debug, Serialize)]

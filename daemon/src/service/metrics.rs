@@ -435,6 +435,40 @@ pub fn metrics_text(st: &Status, ready: bool, now: f64) -> String {
         "1 while the store cannot write (disk full, I/O error).",
     );
     e.sample(f, "", &[], st.store_fault.is_some());
+    if let Some(fl) = &st.fleet {
+        let f = e.family(
+            "rheod_mqtt_connected",
+            Gauge,
+            "1 while the fleet publisher has a Sparkplug session with the broker.",
+        );
+        e.sample(f, "", &[], fl.state == "connected");
+        let f = e.family(
+            "rheod_mqtt_backlog",
+            Gauge,
+            "Stored entries the broker has not acknowledged yet.",
+        );
+        e.sample(f, "", &[], u64::try_from(fl.backlog).unwrap_or(0));
+        for (name, help, v) in [
+            (
+                "rheod_mqtt_published_total",
+                "MQTT messages handed to the broker since start (births included).",
+                fl.published_total,
+            ),
+            (
+                "rheod_mqtt_acknowledged_total",
+                "Entries the broker acknowledged since start (QoS 1).",
+                fl.acknowledged_total,
+            ),
+            (
+                "rheod_mqtt_connections_total",
+                "Sparkplug sessions the broker accepted since start.",
+                fl.connections_total,
+            ),
+        ] {
+            let f = e.family(name, Counter, help);
+            e.sample(f, "", &[], v);
+        }
+    }
     e.render()
 }
 

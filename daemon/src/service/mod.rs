@@ -1,19 +1,25 @@
 //! The station as a service (issue 5): what `rheod run` adds around the
 //! station loop — the durable record store, the HTTP endpoints, the WITS0
-//! feed, systemd's notify protocol — and the environment checks of the
+//! feed, the fleet publisher (MQTT, Sparkplug B), systemd's notify
+//! protocol — and the environment checks of the
 //! config ([`check`]). The config itself is [`crate::config`]'s.
 //!
 //! The station cores know nothing of this; [`sink::ServiceSink`] receives
 //! what the loop in [`crate::run`] produces and hands it to the store writer
 //! (a thread of its own), which commits it first and only then tells
-//! stdout, the HTTP state, the event stream and the WITS0 port. Nothing here
-//! may hold station logic.
+//! stdout, the HTTP state, the event stream and the WITS0 port. The fleet
+//! publisher ([`fleet`]) reads the committed entries back from the store on
+//! a thread of its own. Nothing here may hold station logic.
 
 pub mod check;
+pub mod fleet;
 pub mod http;
 pub mod metrics;
 pub mod notify;
 pub mod sink;
+pub mod sparkplug;
+#[allow(missing_docs, clippy::all)]
+pub mod sparkplug_b;
 pub mod store;
 pub mod units;
 pub mod wits;
@@ -93,6 +99,42 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
         .collect();
     let (mut sink, shared) =
         sink::ServiceSink::new(&set, &interfaces, store, &data_dir, out, cfg.wits.clone())?;
+    let fleet = match &cfg.mqtt {
+        Some(m) => {
+            let credentials = fleet::load_credentials(m).map_err(|problems| {
+                problems
+                    .iter()
+                    .map(|(k, r)| format!("{k}: {r}"))
+                    .collect::<Vec<_>>()
+                    .join("\n")
+            })?;
+            let devices = cfg
+                .marsh
+                .iter()
+                .map(|s| (s.name.clone(), sparkplug::DeviceKind::Marsh))
+                .chain(
+                    cfg.helical
+                        .iter()
+                        .map(|s| (s.name.clone(), sparkplug::DeviceKind::Helical)),
+                )
+                .chain(
+                    cfg.concentric
+                        .iter()
+                        .map(|s| (s.name.clone(), sparkplug::DeviceKind::Concentric)),
+                )
+                .collect();
+            let f = fleet::Fleet::spawn(
+                m.clone(),
+                credentials,
+                devices,
+                data_dir.clone(),
+                shared.clone(),
+            )?;
+            tracing::info!(broker = %m.url, group = %m.group_id, edge = %m.edge_node_id, "mqtt: publishing the store as Sparkplug B");
+            Some(f)
+        }
+        None => None,
+    };
     let (control_tx, control_rx) = tokio::sync::mpsc::channel(16);
     if let Some(addr) = cfg.http.bind {
         let state = http::AppState {
@@ -111,6 +153,10 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
     let result = run_stations(set, bus, opts, Some(control_rx), shutdown, &mut sink).await;
     // Every report the loop made is committed, or written out as unstored.
     let end = sink.finish();
+    // Then the fleet: what was just committed may still go out.
+    if let Some(f) = fleet {
+        f.stop().await;
+    }
     if end.unstored > 0 {
         eprintln!(
             "rheod: {} report(s) could not be stored; each is on stdout as an \"unstored\" line",

@@ -227,6 +227,33 @@ pub struct Status {
     pub wits_blocks: (u64, u64),
     /// How late the loop ran the stations' timers (as of the last tick).
     pub timer_lateness: Lateness,
+    /// The fleet publisher's state (`None` without `[mqtt]`).
+    pub fleet: Option<FleetStatus>,
+}
+
+/// The fleet publisher on `/status` (`mqtt`) and `/metrics`: written by
+/// [`super::fleet`], read by HTTP.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct FleetStatus {
+    /// The broker's URL.
+    pub broker: String,
+    /// `connecting`, `waiting_for_host`, `connected`, `disconnected`,
+    /// `stopped`.
+    pub state: &'static str,
+    /// Why it is not connected (a refusal names the keys to look at).
+    pub error: Option<String>,
+    /// Every entry up to this id is acknowledged by the broker.
+    pub cursor_id: i64,
+    /// Stored entries not yet acknowledged.
+    pub backlog: i64,
+    /// Messages handed to the broker since start (births included).
+    pub published_total: u64,
+    /// Entries the broker acknowledged since start.
+    pub acknowledged_total: u64,
+    /// Sessions the broker accepted since start.
+    pub connections_total: u64,
+    /// The current session's Sparkplug `bdSeq`.
+    pub bd_seq: u64,
 }
 
 impl Default for Status {
@@ -244,6 +271,7 @@ impl Default for Status {
             store_fault: None,
             wits_blocks: (0, 0),
             timer_lateness: Lateness::default(),
+            fleet: None,
         }
     }
 }
@@ -532,6 +560,7 @@ impl ServiceSink {
             store_fault: None,
             wits_blocks: (0, 0),
             timer_lateness: Lateness::default(),
+            fleet: None,
         };
         seed_last_measurements(&store, &mut status);
         let stations_n = status.stations.len();

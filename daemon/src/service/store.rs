@@ -235,6 +235,10 @@ CREATE TABLE IF NOT EXISTS entries (
 );
 CREATE INDEX IF NOT EXISTS entries_by_kind ON entries (kind, station, id);
 CREATE INDEX IF NOT EXISTS entries_by_time ON entries (unix_s);
+CREATE TABLE IF NOT EXISTS fleet (
+    key   TEXT PRIMARY KEY,
+    value INTEGER NOT NULL
+);
 ";
 
 /// Path of the database in `dir`.
@@ -615,6 +619,56 @@ pub fn query(conn: &Connection, q: &Query<'_>) -> Result<Vec<Entry>, StoreError>
         },
         false,
     )
+}
+
+/// The fleet publisher's keys in the `fleet` table: the last entry id the
+/// broker acknowledged, and the last Sparkplug `bdSeq` used.
+pub mod fleet_key {
+    /// Every entry up to this id has been acknowledged by the broker (QoS 1).
+    pub const CURSOR: &str = "cursor";
+    /// The `bdSeq` of the last connection (its NBIRTH and NDEATH).
+    pub const BD_SEQ: &str = "bd_seq";
+}
+
+/// A read-write connection to the store in `dir` for the fleet publisher:
+/// it reads entries and writes only its own `fleet` table. The file must
+/// exist (the store writer creates it).
+pub fn open_fleet(dir: &Path) -> Result<Connection, StoreError> {
+    let path = path_in(dir);
+    let conn = Connection::open_with_flags(
+        &path,
+        OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
+    .map_err(|e| file_error(&path, "open", e))?;
+    conn.busy_timeout(Duration::from_secs(5))?;
+    // The cursor may lag a power cut by a commit: at worst a few records go
+    // out again, marked historical, which a host drops by id.
+    conn.pragma_update(None, "synchronous", "NORMAL")?;
+    conn.execute_batch(SCHEMA)?;
+    Ok(conn)
+}
+
+/// The fleet table's `key`, if set.
+pub fn fleet_value(conn: &Connection, key: &str) -> Result<Option<i64>, StoreError> {
+    use rusqlite::OptionalExtension as _;
+    Ok(conn
+        .query_row("SELECT value FROM fleet WHERE key = ?", [key], |r| r.get(0))
+        .optional()?)
+}
+
+/// Set the fleet table's `key` to `value`.
+pub fn set_fleet_value(conn: &Connection, key: &str, value: i64) -> Result<(), StoreError> {
+    conn.execute(
+        "INSERT INTO fleet (key, value) VALUES (?1, ?2) \
+         ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+        params![key, value],
+    )?;
+    Ok(())
+}
+
+/// The largest entry id in the store (0 when empty).
+pub fn last_id(conn: &Connection) -> Result<i64, StoreError> {
+    Ok(conn.query_row("SELECT COALESCE(MAX(id), 0) FROM entries", [], |r| r.get(0))?)
 }
 
 /// One page of entries, walked by id (the `/measurements` cursors).
