@@ -429,7 +429,7 @@ impl Publisher {
             Ok(v) => v.map_or(0, |b| (b + 1).rem_euclid(256)),
             Err(e) => return Ended::Lost(format!("the store: {e}")),
         };
-        if let Err(e) = store::set_fleet_value(conn, fleet_key::BD_SEQ, bd_seq) {
+        if let Err(e) = set_waiting(conn, fleet_key::BD_SEQ, bd_seq) {
             return Ended::Lost(format!("the store: {e}"));
         }
         let mut node = EdgeNode::new(
@@ -592,7 +592,14 @@ impl Publisher {
                     }
                 },
                 got = self.wake.recv() => match got {
-                    Ok(e) => s.store_last = s.store_last.max(e.id),
+                    Ok(e) => {
+                        // Every wake-up queued meanwhile, for one read of
+                        // the store: a burst of commits is one page.
+                        s.store_last = s.store_last.max(e.id);
+                        while let Ok(e) = self.wake.try_recv() {
+                            s.store_last = s.store_last.max(e.id);
+                        }
+                    }
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {
                         if let Ok(id) = store::last_id(conn) {
                             s.store_last = s.store_last.max(id);
@@ -659,11 +666,18 @@ impl Publisher {
     fn save_cursor(&self, conn: &rusqlite::Connection, s: &mut SessionState, force: bool) {
         let cursor = s.unacked.first().map_or(s.sent, |first| first - 1);
         if cursor > s.cursor && (force || s.saved_at.elapsed() >= CURSOR_EVERY) {
-            match store::set_fleet_value(conn, fleet_key::CURSOR, cursor) {
+            let written = if force {
+                set_waiting(conn, fleet_key::CURSOR, cursor)
+            } else {
+                store::set_fleet_value(conn, fleet_key::CURSOR, cursor)
+            };
+            match written {
                 Ok(()) => {
                     s.cursor = cursor;
                     s.saved_at = Instant::now();
                 }
+                // The writer is committing: next time.
+                Err(e) if store::is_busy(&e) => {}
                 Err(e) => tracing::warn!(error = %e, "mqtt: the cursor could not be written"),
             }
         }
@@ -678,6 +692,24 @@ impl Publisher {
             f.cursor_id = cursor_id;
             f.backlog = backlog;
         });
+    }
+}
+
+/// Set a fleet `key`, trying again for up to 2 s while the store writer
+/// holds the write lock (this blocks the publisher's thread only).
+fn set_waiting(
+    conn: &rusqlite::Connection,
+    key: &str,
+    value: i64,
+) -> Result<(), store::StoreError> {
+    let t0 = Instant::now();
+    loop {
+        match store::set_fleet_value(conn, key, value) {
+            Err(e) if store::is_busy(&e) && t0.elapsed() < Duration::from_secs(2) => {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            other => return other,
+        }
     }
 }
 

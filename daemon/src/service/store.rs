@@ -631,8 +631,8 @@ pub mod fleet_key {
 }
 
 /// A read-write connection to the store in `dir` for the fleet publisher:
-/// it reads entries and writes only its own `fleet` table. The file must
-/// exist (the store writer creates it).
+/// it reads entries and writes only its own `fleet` table. The file and
+/// its schema must exist (the store writer makes them when it opens).
 pub fn open_fleet(dir: &Path) -> Result<Connection, StoreError> {
     let path = path_in(dir);
     let conn = Connection::open_with_flags(
@@ -640,11 +640,15 @@ pub fn open_fleet(dir: &Path) -> Result<Connection, StoreError> {
         OpenFlags::SQLITE_OPEN_READ_WRITE | OpenFlags::SQLITE_OPEN_NO_MUTEX,
     )
     .map_err(|e| file_error(&path, "open", e))?;
-    conn.busy_timeout(Duration::from_secs(5))?;
+    // No busy wait: reads never wait in WAL mode, and a write of the cursor
+    // that finds the writer committing gives way at once (SQLITE_BUSY) and
+    // is tried again later (`fleet::save_cursor`), so the publisher never
+    // queues behind the store writer.
+    conn.busy_timeout(Duration::ZERO)?;
     // The cursor may lag a power cut by a commit: at worst a few records go
     // out again, marked historical, which a host drops by id.
     conn.pragma_update(None, "synchronous", "NORMAL")?;
-    conn.execute_batch(SCHEMA)?;
+    // The `fleet` table is the writer's schema (made at its open).
     Ok(conn)
 }
 
@@ -654,6 +658,13 @@ pub fn fleet_value(conn: &Connection, key: &str) -> Result<Option<i64>, StoreErr
     Ok(conn
         .query_row("SELECT value FROM fleet WHERE key = ?", [key], |r| r.get(0))
         .optional()?)
+}
+
+/// Whether `e` is SQLite's "the database is locked" (another connection is
+/// writing): worth trying again.
+pub fn is_busy(e: &StoreError) -> bool {
+    matches!(e, StoreError::Sqlite(rusqlite::Error::SqliteFailure(f, _))
+        if matches!(f.code, ErrorCode::DatabaseBusy | ErrorCode::DatabaseLocked))
 }
 
 /// Set the fleet table's `key` to `value`.
