@@ -243,7 +243,8 @@ async fn host_loop(port: u16, got: Received, stop: Arc<AtomicBool>) {
                     let _ = client.try_publish(&state_topic, QoS::AtLeastOnce, true, state(true));
                 }
                 Ok(Ok(Event::Incoming(Packet::Publish(p)))) => {
-                    if !p.topic.starts_with("spBv1.0/STATE/") {
+                    // The edge's messages only: not STATE, not commands.
+                    if !p.topic.starts_with("spBv1.0/STATE/") && !p.topic.contains("/NCMD/") {
                         got.lock()
                             .unwrap()
                             .push((p.topic.clone(), p.payload.to_vec()));
@@ -891,14 +892,14 @@ fn tls_with_a_private_ca_and_a_client_certificate() {
     certificates(&dir, "server", "127.0.0.1", "IP:127.0.0.1");
     certificates(&dir, "client", "rig-1", "DNS:rig-1");
     certificates(&dir, "other", "127.0.0.1", "IP:127.0.0.1");
-    let free = || {
-        std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port()
-    };
-    let (plain, tls) = (free(), free());
+    // Both ports held at once, so that they differ.
+    let a = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let b = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let (plain, tls) = (
+        a.local_addr().unwrap().port(),
+        b.local_addr().unwrap().port(),
+    );
+    drop((a, b));
     let d = dir.display();
     // The client certificate's CA signs nothing else here: the broker trusts
     // it for clients only.
@@ -1005,4 +1006,104 @@ fn tls_with_a_private_ca_and_a_client_certificate() {
     );
     report(&format!("fleet: no client certificate: {}", s["error"]));
     drop(rheod);
+}
+
+/// Publish one message (QoS 1) to the broker on `port` and wait for its
+/// PUBACK.
+fn publish_once(port: u16, topic: &str, payload: Vec<u8>) {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let (client, mut events) =
+            AsyncClient::new(MqttOptions::new("fleet-test-command", "127.0.0.1", port), 8);
+        client
+            .try_publish(topic, QoS::AtLeastOnce, false, payload)
+            .unwrap();
+        let t0 = Instant::now();
+        loop {
+            match tokio::time::timeout(Duration::from_secs(10), events.poll()).await {
+                Ok(Ok(Event::Incoming(Packet::PubAck(_)))) => return,
+                Ok(Ok(_)) => {}
+                other => panic!("publishing {topic}: {other:?}"),
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "no PUBACK for {topic}"
+            );
+        }
+    });
+}
+
+/// A host's `Node Control/Rebirth` (NCMD): the NBIRTH and every DBIRTH
+/// again, under the same bdSeq, `seq` from 0, and the data goes on. An
+/// NCMD that is not a Sparkplug payload changes nothing.
+#[test]
+fn a_rebirth_command_births_the_node_again_in_the_same_session() {
+    if !tools("the rebirth test") {
+        return;
+    }
+    let dir = tmp("rebirth");
+    let broker = Broker::start(&dir, None);
+    let host = Host::start(broker.port);
+    let cfg = config(&dir, broker.port, "");
+    let (_rheod, _addr) = demo(&cfg, &dir.join("data"));
+    let count = |kind: &str| host.messages().iter().filter(|m| m.kind() == kind).count();
+    wait("the first data", Duration::from_secs(120), || {
+        count("DDATA") >= 3
+    });
+    let ncmd = "spBv1.0/fleet-test/NCMD/rig-1";
+    publish_once(broker.port, ncmd, b"\xff\xfe not protobuf".to_vec());
+    let rebirth = Payload {
+        metrics: vec![Metric {
+            name: Some("Node Control/Rebirth".into()),
+            datatype: Some(11),
+            value: Some(metric::Value::BooleanValue(true)),
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    publish_once(broker.port, ncmd, rebirth.encode_to_vec());
+    wait("the second NBIRTH", Duration::from_secs(30), || {
+        count("NBIRTH") >= 2
+    });
+    let at = host.messages().len();
+    wait("data after the rebirth", Duration::from_secs(60), || {
+        host.messages()[at..].iter().any(|m| m.kind() == "DDATA")
+    });
+    let msgs = host.messages();
+    let births: Vec<usize> = msgs
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| m.kind() == "NBIRTH")
+        .map(|(i, _)| i)
+        .collect();
+    assert_eq!(births.len(), 2, "one rebirth asked for, one NBIRTH more");
+    let bd = |i: usize| msgs[i].metric("bdSeq").and_then(|b| b.value.clone());
+    assert_eq!(
+        bd(births[0]),
+        bd(births[1]),
+        "a rebirth keeps the session's bdSeq"
+    );
+    let after: Vec<&Msg> = msgs[births[1]..].iter().collect();
+    assert_eq!(after[0].payload.seq, Some(0));
+    let dbirths: Vec<&str> = after
+        .iter()
+        .take(3)
+        .filter(|m| m.kind() == "DBIRTH")
+        .map(|m| m.topic.rsplit('/').next().unwrap())
+        .collect();
+    assert_eq!(
+        dbirths,
+        ["marsh-1", "helical-1"],
+        "every DBIRTH right after the NBIRTH"
+    );
+    for w in after.windows(2) {
+        assert_eq!(
+            w[1].payload.seq,
+            w[0].payload.seq.map(|s| (s + 1) % 256),
+            "seq after the rebirth"
+        );
+    }
 }
