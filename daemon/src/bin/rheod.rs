@@ -646,13 +646,18 @@ fn run(command: Command) -> Result<(), String> {
             match checked {
                 Ok(cfg) => {
                     println!(
-                        "{path}: ok — interface {}, {} Marsh and {} helical station(s), HTTP {}, data in {}{}",
+                        "{path}: ok — interface {}, {} Marsh, {} helical and {} concentric station(s), HTTP {}, data in {}{}{}",
                         cfg.interfaces().join(" + "),
                         cfg.marsh.len(),
                         cfg.helical.len(),
+                        cfg.concentric.len(),
                         rheo_core::config::file::bind::text(cfg.http.bind),
                         cfg.data_dir().display(),
                         cfg.wits.as_ref().map_or(String::new(), |w| format!(", WITS0 on {} at {} Bd", w.port, w.baud)),
+                        cfg.mqtt.as_ref().map_or(String::new(), |m| format!(
+                            ", MQTT to {} as spBv1.0/{}/…/{}",
+                            m.url, m.group_id, m.edge_node_id
+                        )),
                     );
                     Ok(())
                 }
