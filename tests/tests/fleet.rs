@@ -332,23 +332,8 @@ fn demo(cfg: &Path, data: &Path) -> (Proc, std::net::SocketAddr) {
             .arg(data)
             .env("RUST_LOG", "warn,rheod=info"),
     );
-    let t0 = Instant::now();
-    loop {
-        let err = p.stderr.lock().unwrap().clone();
-        if let Some(addr) = err
-            .lines()
-            .find_map(|l| l.strip_prefix("rheod demo: http://"))
-            .and_then(|l| l.split('/').next())
-            .and_then(|a| a.parse().ok())
-        {
-            return (p, addr);
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(120),
-            "no HTTP address: {err}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let addr = p.http_addr();
+    (p, addr)
 }
 
 fn http_get(addr: std::net::SocketAddr, path: &str) -> String {

@@ -588,23 +588,8 @@ fn demo_with_store(dir: &Path, store: &str) -> (Proc, std::net::SocketAddr) {
             .arg(dir.join("data"))
             .env("RUST_LOG", "info"),
     );
-    let t0 = Instant::now();
-    loop {
-        let err = p.stderr.lock().unwrap().clone();
-        if let Some(addr) = err
-            .lines()
-            .find_map(|l| l.strip_prefix("rheod demo: http://"))
-            .and_then(|l| l.split('/').next())
-            .and_then(|a| a.parse().ok())
-        {
-            return (p, addr);
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(120),
-            "no HTTP address: {err}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let addr = p.http_addr();
+    (p, addr)
 }
 
 fn status_code(response: &str) -> u16 {

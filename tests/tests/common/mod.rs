@@ -150,6 +150,29 @@ impl Proc {
         }
     }
 
+    /// The HTTP address `rheod demo --http` says on stderr (`rheod demo:
+    /// http://ADDR/`), waiting up to two minutes for it.
+    pub fn http_addr(&self) -> std::net::SocketAddr {
+        let t0 = Instant::now();
+        loop {
+            let err = self.stderr.lock().unwrap().clone();
+            if let Some(addr) = err
+                .lines()
+                .find_map(|l| l.strip_prefix("rheod demo: http://"))
+                .and_then(|l| l.split('/').next())
+                .and_then(|a| a.parse().ok())
+            {
+                return addr;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(120),
+                "{}: no HTTP address: {err}",
+                self.name
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
     pub fn signal(&self, sig: &str) {
         let _ = Command::new("kill")
             .args([sig, &self.child.id().to_string()])
