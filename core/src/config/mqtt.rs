@@ -25,11 +25,17 @@ use std::path::PathBuf;
 #[serde(deny_unknown_fields)]
 pub struct MqttConfig {
     /// The broker: `mqtt://host[:port]` (default port 1883) or
-    /// `mqtts://host[:port]` (TLS, default port 8883).
-    pub url: BrokerUrl,
-    /// The Sparkplug group id (the topic's second level).
+    /// `mqtts://host[:port]` (TLS, default port 8883). Required: `None`
+    /// only in a config [`problems`] refuses (so that a bad URL is named
+    /// beside every other problem, not instead of them).
+    #[serde(default)]
+    pub url: Option<BrokerUrl>,
+    /// The Sparkplug group id (the topic's second level). Required.
+    #[serde(default)]
     pub group_id: String,
     /// The Sparkplug edge node id: this rig PC, unique in the group.
+    /// Required.
+    #[serde(default)]
     pub edge_node_id: String,
     /// A Sparkplug primary host application: when set, nothing is published
     /// until its `spBv1.0/STATE/{id}` says it is online, and the records
@@ -191,6 +197,12 @@ pub fn sparkplug_id_problem(id: &str) -> Option<String> {
 pub fn problems(m: &MqttConfig, stations: &[(&str, String)]) -> Vec<(String, String)> {
     let mut out = Vec::new();
     let mut p = |k: &str, r: String| out.push((k.to_string(), r));
+    if m.url.is_none() {
+        p(
+            "mqtt.url",
+            "missing: the broker, mqtt://host[:port] or mqtts://host[:port]".into(),
+        );
+    }
     for (key, id) in [
         ("mqtt.group_id", Some(&m.group_id)),
         ("mqtt.edge_node_id", Some(&m.edge_node_id)),
@@ -220,7 +232,7 @@ pub fn problems(m: &MqttConfig, stations: &[(&str, String)]) -> Vec<(String, Str
             "a password needs mqtt.username".into(),
         );
     }
-    if !m.url.tls {
+    if let Some(url) = m.url.as_ref().filter(|u| !u.tls) {
         for (key, v) in [
             ("mqtt.ca_file", &m.ca_file),
             ("mqtt.client_cert_file", &m.client_cert_file),
@@ -229,7 +241,7 @@ pub fn problems(m: &MqttConfig, stations: &[(&str, String)]) -> Vec<(String, Str
             if v.is_some() {
                 p(
                     key,
-                    format!("is for TLS, but mqtt.url is {}: use mqtts://", m.url),
+                    format!("is for TLS, but mqtt.url is {url}: use mqtts://"),
                 );
             }
         }

@@ -656,7 +656,9 @@ fn run(command: Command) -> Result<(), String> {
                         cfg.wits.as_ref().map_or(String::new(), |w| format!(", WITS0 on {} at {} Bd", w.port, w.baud)),
                         cfg.mqtt.as_ref().map_or(String::new(), |m| format!(
                             ", MQTT to {} as spBv1.0/{}/…/{}",
-                            m.url, m.group_id, m.edge_node_id
+                            m.url.as_ref().map_or_else(String::new, ToString::to_string),
+                            m.group_id,
+                            m.edge_node_id
                         )),
                     );
                     Ok(())
