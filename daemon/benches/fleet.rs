@@ -193,7 +193,7 @@ fn main() {
         let t0 = Instant::now();
         let mut bytes = 0;
         for _ in 0..n {
-            bytes += node.entry(&e, false, 0).payload.len();
+            bytes += node.entry(&e, false, 0, usize::MAX).payload.len();
         }
         let s = t0.elapsed().as_secs_f64();
         println!(
@@ -241,8 +241,10 @@ fn main() {
     let devices = vec![("marsh-1".to_string(), DeviceKind::Marsh)];
     let sh = shared(&data);
     let t0 = Instant::now();
+    let url = cfg.url.clone().expect("a broker URL");
     let fleet = Fleet::spawn(
         cfg.clone(),
+        url.clone(),
         creds.clone(),
         devices.clone(),
         data.clone(),
@@ -267,7 +269,8 @@ fn main() {
     let sh = shared(&data);
     let before = count.load(Ordering::SeqCst);
     last.store(0, Ordering::SeqCst);
-    let fleet = Fleet::spawn(cfg, creds, devices, data.clone(), sh.clone()).expect("the publisher");
+    let fleet =
+        Fleet::spawn(cfg, url, creds, devices, data.clone(), sh.clone()).expect("the publisher");
     std::thread::sleep(Duration::from_millis(500));
     let rows = entries(1_000_000, &cycle);
     let t0 = Instant::now();

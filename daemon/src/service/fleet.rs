@@ -31,6 +31,7 @@
 use super::sink::{FleetStatus, Shared};
 use super::sparkplug::{self, DeviceKind, EdgeNode, NodeCommand, Outgoing};
 use super::store::{self, fleet_key, Entry};
+use rheo_core::config::mqtt::BrokerUrl;
 use rheo_core::config::MqttConfig;
 use rumqttc::{
     AsyncClient, ConnectReturnCode, ConnectionError, Event, LastWill, MqttOptions, Packet, QoS,
@@ -51,6 +52,11 @@ const CHANNEL: usize = 4 * WINDOW;
 /// The largest packet either way (a record's line with its steps is a few
 /// kB; rumqttc's default of 10 kB is too tight).
 const MAX_PACKET_BYTES: usize = 1 << 20;
+
+/// The largest payload of an entry's message: beyond it the stored line is
+/// left out (`Entry/record` null), so that one huge entry cannot fail every
+/// session on it. Room is left for the topic and the packet's header.
+const PAYLOAD_BYTES: usize = MAX_PACKET_BYTES - 4096;
 
 /// How often the cursor is written while acknowledgements stream in.
 const CURSOR_EVERY: Duration = Duration::from_millis(250);
@@ -76,19 +82,11 @@ impl std::fmt::Debug for Credentials {
 }
 
 /// Read the password file and the TLS files of `cfg`: every problem as
-/// `(key, reason)`.
+/// `(key, reason)`, each file's on its own.
 pub fn load_credentials(cfg: &MqttConfig) -> Result<Credentials, Vec<(String, String)>> {
     let mut problems = Vec::new();
-    let read =
-        |key: &str, path: &Path, problems: &mut Vec<(String, String)>| match std::fs::read(path) {
-            Ok(b) => Some(b),
-            Err(e) => {
-                problems.push((key.to_string(), format!("{}: {e}", path.display())));
-                None
-            }
-        };
     let password = cfg.password_file.as_ref().and_then(|p| {
-        let bytes = read("mqtt.password_file", p, &mut problems)?;
+        let bytes = read_file("mqtt.password_file", p, &mut problems)?;
         let text = String::from_utf8_lossy(&bytes);
         let line = text.lines().next().unwrap_or("").trim_end_matches('\r');
         if line.is_empty() {
@@ -100,8 +98,8 @@ pub fn load_credentials(cfg: &MqttConfig) -> Result<Credentials, Vec<(String, St
         }
         Some(line.to_string())
     });
-    let tls = if cfg.url.tls {
-        tls_config(cfg, &mut problems, &read)
+    let tls = if cfg.url.as_ref().is_some_and(|u| u.tls) {
+        tls_config(cfg, &mut problems)
     } else {
         None
     };
@@ -112,43 +110,65 @@ pub fn load_credentials(cfg: &MqttConfig) -> Result<Credentials, Vec<(String, St
     }
 }
 
-type Reader<'a> = dyn Fn(&str, &Path, &mut Vec<(String, String)>) -> Option<Vec<u8>> + 'a;
+/// The bytes of `path`, or a problem at `key`.
+fn read_file(key: &str, path: &Path, problems: &mut Vec<(String, String)>) -> Option<Vec<u8>> {
+    match std::fs::read(path) {
+        Ok(b) => Some(b),
+        Err(e) => {
+            problems.push((key.to_string(), format!("{}: {e}", path.display())));
+            None
+        }
+    }
+}
+
+/// The PEM certificates in `path` (at least one), or a problem at `key`.
+fn certificates(
+    key: &str,
+    path: &Path,
+    problems: &mut Vec<(String, String)>,
+) -> Option<Vec<rustls::pki_types::CertificateDer<'static>>> {
+    use rustls::pki_types::pem::PemObject as _;
+    use rustls::pki_types::CertificateDer;
+    let bytes = read_file(key, path, problems)?;
+    let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&bytes)
+        .filter_map(Result::ok)
+        .collect();
+    if certs.is_empty() {
+        problems.push((
+            key.to_string(),
+            format!("{}: no PEM certificate in it", path.display()),
+        ));
+        return None;
+    }
+    Some(certs)
+}
 
 /// The rustls client config of `cfg` (ring's provider): its CA file's
-/// roots or the system's, and the client certificate if given.
+/// roots or the system's, and the client certificate if given. Every file
+/// is read and its problem said, whatever the others'.
 fn tls_config(
     cfg: &MqttConfig,
     problems: &mut Vec<(String, String)>,
-    read: &Reader<'_>,
 ) -> Option<Arc<rustls::ClientConfig>> {
     use rustls::pki_types::pem::PemObject as _;
-    use rustls::pki_types::{CertificateDer, PrivateKeyDer};
+    use rustls::pki_types::PrivateKeyDer;
     let mut roots = rustls::RootCertStore::empty();
-    match &cfg.ca_file {
-        Some(path) => {
-            let bytes = read("mqtt.ca_file", path, problems)?;
-            let certs: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&bytes)
-                .filter_map(Result::ok)
-                .collect();
-            if certs.is_empty() {
-                problems.push((
-                    "mqtt.ca_file".into(),
-                    format!("{}: no PEM certificate in it", path.display()),
-                ));
-                return None;
-            }
+    let roots_ok = match &cfg.ca_file {
+        Some(path) => certificates("mqtt.ca_file", path, problems).is_some_and(|certs| {
+            let mut ok = true;
             for c in certs {
                 if let Err(e) = roots.add(c) {
                     problems.push((
                         "mqtt.ca_file".into(),
                         format!("{}: a certificate rustls refuses: {e}", path.display()),
                     ));
+                    ok = false;
                 }
             }
-        }
+            ok
+        }),
         None => {
-            let found = rustls_native_certs::load_native_certs();
-            for c in found.certs {
+            for c in rustls_native_certs::load_native_certs().certs {
                 let _ = roots.add(c);
             }
             if roots.is_empty() {
@@ -156,10 +176,33 @@ fn tls_config(
                     "mqtt.ca_file".into(),
                     "the system has no CA certificates: give the broker's CA".into(),
                 ));
-                return None;
+            }
+            !roots.is_empty()
+        }
+    };
+    let client = match (&cfg.client_cert_file, &cfg.client_key_file) {
+        (Some(cert), Some(key)) => {
+            let chain = certificates("mqtt.client_cert_file", cert, problems);
+            let key_der = read_file("mqtt.client_key_file", key, problems).and_then(|b| {
+                let k = PrivateKeyDer::from_pem_slice(&b).ok();
+                if k.is_none() {
+                    problems.push((
+                        "mqtt.client_key_file".into(),
+                        format!("{}: no PEM private key in it", key.display()),
+                    ));
+                }
+                k
+            });
+            match (chain, key_der) {
+                (Some(c), Some(k)) => Some(Some((c, k))),
+                _ => None,
             }
         }
-    }
+        _ => Some(None),
+    };
+    let (true, Some(client)) = (roots_ok, client) else {
+        return None;
+    };
     // ring, not aws-lc-rs: no cmake and C build on the rig PC's toolchain.
     // rustls marks ring's provider deprecated for its lack of post-quantum
     // key exchange; a broker link inside an operator's network takes that.
@@ -174,39 +217,18 @@ fn tls_config(
             return None;
         }
     };
-    match (&cfg.client_cert_file, &cfg.client_key_file) {
-        (Some(cert), Some(key)) => {
-            let cert_bytes = read("mqtt.client_cert_file", cert, problems)?;
-            let key_bytes = read("mqtt.client_key_file", key, problems)?;
-            let chain: Vec<CertificateDer<'static>> = CertificateDer::pem_slice_iter(&cert_bytes)
-                .filter_map(Result::ok)
-                .collect();
-            if chain.is_empty() {
-                problems.push((
-                    "mqtt.client_cert_file".into(),
-                    format!("{}: no PEM certificate in it", cert.display()),
-                ));
-                return None;
-            }
-            let Ok(key_der) = PrivateKeyDer::from_pem_slice(&key_bytes) else {
+    match client {
+        Some((chain, key_der)) => match builder.with_client_auth_cert(chain, key_der) {
+            Ok(c) => Some(Arc::new(c)),
+            Err(e) => {
                 problems.push((
                     "mqtt.client_key_file".into(),
-                    format!("{}: no PEM private key in it", key.display()),
+                    format!("not the key of mqtt.client_cert_file: {e}"),
                 ));
-                return None;
-            };
-            match builder.with_client_auth_cert(chain, key_der) {
-                Ok(c) => Some(Arc::new(c)),
-                Err(e) => {
-                    problems.push((
-                        "mqtt.client_key_file".into(),
-                        format!("{}: not the certificate's key: {e}", key.display()),
-                    ));
-                    None
-                }
+                None
             }
-        }
-        _ => Some(Arc::new(builder.with_no_client_auth())),
+        },
+        None => Some(Arc::new(builder.with_no_client_auth())),
     }
 }
 
@@ -218,10 +240,11 @@ pub struct Fleet {
 }
 
 impl Fleet {
-    /// Start publishing the store in `data_dir` to `cfg`'s broker, with a
-    /// device per station in `devices`.
+    /// Start publishing the store in `data_dir` to the broker at `url`
+    /// with `cfg`'s ids, a device per station in `devices`.
     pub fn spawn(
         cfg: MqttConfig,
+        url: BrokerUrl,
         credentials: Credentials,
         devices: Vec<(String, DeviceKind)>,
         data_dir: PathBuf,
@@ -236,13 +259,14 @@ impl Fleet {
             .map_err(|e| format!("mqtt: a runtime for the publisher: {e}"))?;
         shared.update(|st| {
             st.fleet = Some(FleetStatus {
-                broker: cfg.url.to_string(),
+                broker: url.to_string(),
                 state: "connecting",
                 ..FleetStatus::default()
             })
         });
         let publisher = Publisher {
             cfg,
+            url,
             credentials,
             devices,
             data_dir,
@@ -269,8 +293,9 @@ impl Fleet {
     /// and disconnect; what is left goes out at the next start.
     pub async fn stop(self) {
         let _ = self.stop.send(true);
-        // The drain, the NDEATH and the disconnect, with a margin.
-        let _ = tokio::time::timeout(STOP_DRAIN + Duration::from_secs(3), self.done).await;
+        // The drain, the cursor's last write (up to 2 s), the NDEATH and the
+        // DISCONNECT (up to 2 s), with a margin.
+        let _ = tokio::time::timeout(STOP_DRAIN + Duration::from_secs(5), self.done).await;
     }
 }
 
@@ -281,10 +306,13 @@ enum Ended {
     /// The connection failed, was refused or lost, or the host went away:
     /// the reason, for `/status` and the log.
     Lost(String),
+    /// The store: its connection is opened again for the next session.
+    Store(String),
 }
 
 struct Publisher {
     cfg: MqttConfig,
+    url: BrokerUrl,
     credentials: Credentials,
     devices: Vec<(String, DeviceKind)>,
     data_dir: PathBuf,
@@ -294,8 +322,9 @@ struct Publisher {
     /// The last error logged, and when: a broker down for an hour is one
     /// line a minute, not one per attempt.
     logged: Option<(String, Instant)>,
-    /// The publisher's own store connection (see [`store::open_fleet`]).
-    conn: Option<rusqlite::Connection>,
+    /// The publisher's own store connection (see [`store::open_fleet`]) and
+    /// the database file's inode when it was opened.
+    conn: Option<(rusqlite::Connection, Option<u64>)>,
 }
 
 fn now_ms() -> u64 {
@@ -304,68 +333,140 @@ fn now_ms() -> u64 {
         .map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
 }
 
+/// The inode of the store's database file (`None` if it cannot be read).
+fn inode(data_dir: &Path) -> Option<u64> {
+    use std::os::unix::fs::MetadataExt as _;
+    std::fs::metadata(store::path_in(data_dir))
+        .ok()
+        .map(|m| m.ino())
+}
+
+/// The MQTT event loop on a task of its own: `EventLoop::poll` is not
+/// cancel-safe (a packet half written when a `select!` arm wins is lost
+/// while rumqttc counts it in flight), so it is never raced; its events
+/// come over a channel, whose `recv` is. The task ends with the first
+/// error, after sending it, or when the receiver is gone.
+struct Events {
+    rx: tokio::sync::mpsc::UnboundedReceiver<Result<Event, ConnectionError>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Events {
+    fn spawn(mut events: rumqttc::EventLoop) -> Events {
+        let (tx, rx) = tokio::sync::mpsc::unbounded_channel();
+        let task = tokio::spawn(async move {
+            loop {
+                let ev = events.poll().await;
+                let failed = ev.is_err();
+                if tx.send(ev).is_err() || failed {
+                    return;
+                }
+            }
+        });
+        Events { rx, task }
+    }
+
+    /// The next event; a loop that ended without saying why is "closed".
+    async fn next(&mut self) -> Result<Event, String> {
+        match self.rx.recv().await {
+            Some(Ok(ev)) => Ok(ev),
+            Some(Err(e)) => Err(describe(&e)),
+            None => Err("the connection closed".into()),
+        }
+    }
+
+    /// Until the DISCONNECT is written (or the link fails), 2 s at most.
+    async fn until_disconnected(&mut self) {
+        let _ = tokio::time::timeout(Duration::from_secs(2), async {
+            while let Ok(ev) = self.next().await {
+                if matches!(ev, Event::Outgoing(rumqttc::Outgoing::Disconnect)) {
+                    break;
+                }
+            }
+        })
+        .await;
+    }
+}
+
+impl Drop for Events {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
 impl Publisher {
     async fn run(mut self) {
         loop {
             if *self.stop.borrow() {
                 return;
             }
-            match self.session().await {
+            let why = match self.session().await {
                 Ended::Stopped => return,
-                Ended::Lost(why) => {
-                    self.status(|f| {
-                        f.state = "disconnected";
-                        f.error = Some(why.clone());
-                    });
-                    let repeat = self
-                        .logged
-                        .as_ref()
-                        .is_some_and(|(w, t)| *w == why && t.elapsed() < Duration::from_secs(60));
-                    if !repeat {
-                        tracing::warn!(broker = %self.cfg.url, error = %why, "mqtt: not connected; records wait in the store");
-                        self.logged = Some((why, Instant::now()));
-                    }
-                    // The backlog grows while the broker is away: show it.
-                    let until =
-                        tokio::time::Instant::now() + Duration::from_secs_f64(self.cfg.reconnect_s);
-                    loop {
-                        self.show_backlog();
-                        let next = until.min(tokio::time::Instant::now() + Duration::from_secs(1));
-                        tokio::select! {
-                            _ = self.stop.changed() => return,
-                            _ = tokio::time::sleep_until(next) => {}
-                        }
-                        if tokio::time::Instant::now() >= until {
-                            break;
-                        }
-                    }
+                Ended::Lost(why) => why,
+                Ended::Store(why) => {
+                    self.conn = None;
+                    why
+                }
+            };
+            self.status(|f| {
+                f.state = "disconnected";
+                f.error = Some(why.clone());
+            });
+            let repeat = self
+                .logged
+                .as_ref()
+                .is_some_and(|(w, t)| *w == why && t.elapsed() < Duration::from_secs(60));
+            if !repeat {
+                tracing::warn!(broker = %self.url, error = %why, "mqtt: not connected; records wait in the store");
+                self.logged = Some((why, Instant::now()));
+            }
+            // A stop seen during the session is not a change any more.
+            if *self.stop.borrow() {
+                return;
+            }
+            // The backlog grows while the broker is away: show it.
+            let until = tokio::time::Instant::now() + Duration::from_secs_f64(self.cfg.reconnect_s);
+            loop {
+                self.show_backlog();
+                let next = until.min(tokio::time::Instant::now() + Duration::from_secs(1));
+                tokio::select! {
+                    _ = self.stop.changed() => return,
+                    _ = tokio::time::sleep_until(next) => {}
+                }
+                if tokio::time::Instant::now() >= until {
+                    break;
                 }
             }
         }
     }
 
-    /// The store connection, opened again after an error (a database moved
-    /// aside and started afresh is then the one read).
+    /// The store connection, opened (again) when there is none, or when
+    /// the database file is another than the one opened (moved aside as
+    /// damaged and started afresh).
     fn conn(&mut self) -> Result<&rusqlite::Connection, String> {
+        let now = inode(&self.data_dir);
+        if self.conn.as_ref().is_some_and(|(_, at)| *at != now) {
+            tracing::warn!("mqtt: the store's database was replaced; publishing the new one");
+            self.conn = None;
+        }
         if self.conn.is_none() {
-            self.conn =
-                Some(store::open_fleet(&self.data_dir).map_err(|e| format!("the store: {e}"))?);
+            let c = store::open_fleet(&self.data_dir).map_err(|e| format!("the store: {e}"))?;
+            self.conn = Some((c, now));
         }
         self.conn
             .as_ref()
+            .map(|(c, _)| c)
             .ok_or_else(|| "the store: not open".to_string())
     }
 
     /// Between sessions: the entries stored and not acknowledged.
     fn show_backlog(&mut self) {
-        let counts = self.conn().and_then(|c| {
-            let last = store::last_id(c).map_err(|e| e.to_string())?;
-            let cursor = store::fleet_value(c, fleet_key::CURSOR).map_err(|e| e.to_string())?;
-            Ok((last, cursor.unwrap_or(0)))
-        });
+        let counts = self
+            .conn()
+            .and_then(|c| backlog(c).map_err(|e| e.to_string()));
         match counts {
-            Ok((last, cursor)) => self.status(|f| {
-                f.backlog = (last - cursor).max(0);
+            Ok((backlog, cursor)) => self.status(|f| {
+                f.backlog = backlog;
                 f.cursor_id = cursor;
             }),
             Err(_) => self.conn = None,
@@ -381,7 +482,7 @@ impl Publisher {
     }
 
     fn options(&self, node: &EdgeNode) -> MqttOptions {
-        let mut o = MqttOptions::new(self.cfg.client_id(), &self.cfg.url.host, self.cfg.url.port);
+        let mut o = MqttOptions::new(self.cfg.client_id(), &self.url.host, self.url.port);
         o.set_keep_alive(Duration::from_secs_f64(self.cfg.keep_alive_s))
             .set_clean_session(true)
             .set_max_packet_size(MAX_PACKET_BYTES, MAX_PACKET_BYTES)
@@ -409,28 +510,28 @@ impl Publisher {
     /// store after the cursor until the connection ends or the service
     /// stops.
     async fn session(&mut self) -> Ended {
-        let conn = match self.conn.take() {
-            Some(c) => c,
-            None => match store::open_fleet(&self.data_dir) {
-                Ok(c) => c,
-                Err(e) => return Ended::Lost(format!("the store: {e}")),
+        let store_file = inode(&self.data_dir);
+        let conn = match self.conn() {
+            Ok(_) => match self.conn.take() {
+                Some((c, _)) => c,
+                None => return Ended::Store("the store: not open".into()),
             },
+            Err(why) => return Ended::Store(why),
         };
-        let ended = self.session_on(&conn).await;
-        // A store error drops the connection; anything else keeps it.
-        if !matches!(&ended, Ended::Lost(why) if why.starts_with("the store")) {
-            self.conn = Some(conn);
+        let ended = self.session_on(&conn, store_file).await;
+        if !matches!(ended, Ended::Store(_)) {
+            self.conn = Some((conn, store_file));
         }
         ended
     }
 
-    async fn session_on(&mut self, conn: &rusqlite::Connection) -> Ended {
+    async fn session_on(&mut self, conn: &rusqlite::Connection, store_file: Option<u64>) -> Ended {
         let bd_seq = match store::fleet_value(conn, fleet_key::BD_SEQ) {
             Ok(v) => v.map_or(0, |b| (b + 1).rem_euclid(256)),
-            Err(e) => return Ended::Lost(format!("the store: {e}")),
+            Err(e) => return Ended::Store(format!("the store: {e}")),
         };
         if let Err(e) = set_waiting(conn, fleet_key::BD_SEQ, bd_seq) {
-            return Ended::Lost(format!("the store: {e}"));
+            return Ended::Store(format!("the store: {e}"));
         }
         let mut node = EdgeNode::new(
             &self.cfg.group_id,
@@ -442,15 +543,16 @@ impl Publisher {
             f.state = "connecting";
             f.bd_seq = node.bd_seq();
         });
-        let (client, mut events) = AsyncClient::new(self.options(&node), CHANNEL);
+        let (client, events) = AsyncClient::new(self.options(&node), CHANNEL);
+        let mut events = Events::spawn(events);
         // The CONNACK.
         loop {
             tokio::select! {
                 _ = self.stop.changed() => return Ended::Stopped,
-                ev = events.poll() => match ev {
+                ev = events.next() => match ev {
                     Ok(Event::Incoming(Packet::ConnAck(_))) => break,
                     Ok(_) => {}
-                    Err(e) => return Ended::Lost(describe(&e)),
+                    Err(why) => return Ended::Lost(why),
                 },
             }
         }
@@ -464,7 +566,9 @@ impl Publisher {
         if let Err(e) = subscribe {
             return Ended::Lost(format!("subscribing: {e}"));
         }
-        let mut s = SessionState::default();
+        // The host's last online STATE's timestamp: an offline one older
+        // than it is stale (an old will) and ignored.
+        let mut host_online_ms: Option<u64> = None;
         if self.cfg.primary_host_id.is_some() {
             self.status(|f| {
                 f.state = "waiting_for_host";
@@ -475,36 +579,36 @@ impl Publisher {
                 tokio::select! {
                     _ = self.stop.changed() => {
                         let _ = client.try_disconnect();
+                        events.until_disconnected().await;
                         return Ended::Stopped;
                     }
                     _ = tick.tick() => {
                         // The records wait in the store meanwhile: show them.
-                        if let (Ok(last), Ok(cursor)) = (
-                            store::last_id(conn),
-                            store::fleet_value(conn, fleet_key::CURSOR),
-                        ) {
-                            self.status(|f| f.backlog = (last - cursor.unwrap_or(0)).max(0));
+                        if let Ok((backlog, _)) = backlog(conn) {
+                            self.status(|f| f.backlog = backlog);
                         }
                     }
-                    ev = events.poll() => match ev {
+                    ev = events.next() => match ev {
                         Ok(Event::Incoming(Packet::Publish(p))) => {
-                            if self.host_state(&p) == Some(true) {
+                            if let Some((true, at)) = self.host_state(&p) {
+                                host_online_ms = at;
                                 break;
                             }
                         }
                         Ok(_) => {}
-                        Err(e) => return Ended::Lost(describe(&e)),
+                        Err(why) => return Ended::Lost(why),
                     },
                 }
             }
         }
         let live_from = match store::last_id(conn) {
             Ok(id) => id + 1,
-            Err(e) => return Ended::Lost(format!("the store: {e}")),
+            Err(e) => return Ended::Store(format!("the store: {e}")),
         };
+        let mut s = SessionState::default();
         s.cursor = match store::fleet_value(conn, fleet_key::CURSOR) {
             Ok(c) => c.unwrap_or(0),
-            Err(e) => return Ended::Lost(format!("the store: {e}")),
+            Err(e) => return Ended::Store(format!("the store: {e}")),
         };
         s.sent = s.cursor;
         s.store_last = live_from - 1;
@@ -518,33 +622,19 @@ impl Publisher {
             f.cursor_id = s.cursor;
             f.backlog = (s.store_last - s.cursor).max(0);
         });
-        tracing::info!(broker = %self.cfg.url, bd_seq = node.bd_seq(), cursor = s.cursor, backlog = s.store_last - s.cursor, "mqtt: connected; Sparkplug NBIRTH sent");
+        tracing::info!(broker = %self.url, bd_seq = node.bd_seq(), cursor = s.cursor, backlog = s.store_last - s.cursor, "mqtt: connected; Sparkplug NBIRTH sent");
         let mut stopping: Option<Instant> = None;
         let mut tick = tokio::time::interval(Duration::from_secs(1));
         loop {
             if let Err(why) = self.fill(conn, &client, &mut node, &mut s, live_from) {
-                return Ended::Lost(why);
+                return Ended::Store(why);
             }
             self.save_cursor(conn, &mut s, false);
             if let Some(t) = stopping {
                 let drained = s.unacked.is_empty() && s.sent >= s.store_last;
                 if drained || t.elapsed() > STOP_DRAIN {
                     self.save_cursor(conn, &mut s, true);
-                    let d = node.death(now_ms());
-                    let _ = client.try_publish(d.topic, QoS::AtLeastOnce, false, d.payload);
-                    let _ = client.try_disconnect();
-                    // Until the DISCONNECT is out (or the link fails).
-                    let _ = tokio::time::timeout(Duration::from_secs(2), async {
-                        loop {
-                            match events.poll().await {
-                                Ok(Event::Outgoing(rumqttc::Outgoing::Disconnect)) | Err(_) => {
-                                    break
-                                }
-                                Ok(_) => {}
-                            }
-                        }
-                    })
-                    .await;
+                    farewell(&client, &mut events, &node).await;
                     self.status(|f| f.state = "stopped");
                     return Ended::Stopped;
                 }
@@ -556,7 +646,7 @@ impl Publisher {
                         s.store_last = s.store_last.max(id);
                     }
                 }
-                ev = events.poll() => match ev {
+                ev = events.next() => match ev {
                     Ok(Event::Outgoing(rumqttc::Outgoing::Publish(pkid))) => {
                         if let Some(carried) = s.unassigned.pop_front() {
                             s.by_pkid.insert(pkid, carried);
@@ -569,12 +659,14 @@ impl Publisher {
                         }
                     }
                     Ok(Event::Incoming(Packet::Publish(p))) => {
-                        if self.host_state(&p) == Some(false) {
-                            self.save_cursor(conn, &mut s, true);
-                            let d = node.death(now_ms());
-                            let _ = client.try_publish(d.topic, QoS::AtLeastOnce, false, d.payload);
-                            let _ = client.try_disconnect();
-                            return Ended::Lost("the primary host went offline".into());
+                        match self.host_state(&p) {
+                            Some((false, at)) if !stale(at, host_online_ms) => {
+                                self.save_cursor(conn, &mut s, true);
+                                farewell(&client, &mut events, &node).await;
+                                return Ended::Lost("the primary host went offline".into());
+                            }
+                            Some((true, at)) => host_online_ms = at.max(host_online_ms),
+                            _ => {}
                         }
                         if p.topic == node.command_topic()
                             && EdgeNode::command(&p.payload) == Some(NodeCommand::Rebirth)
@@ -586,9 +678,9 @@ impl Publisher {
                         }
                     }
                     Ok(_) => {}
-                    Err(e) => {
+                    Err(why) => {
                         self.save_cursor(conn, &mut s, true);
-                        return Ended::Lost(describe(&e));
+                        return Ended::Lost(why);
                     }
                 },
                 got = self.wake.recv() => match got {
@@ -611,6 +703,11 @@ impl Publisher {
                     }
                 },
                 _ = tick.tick() => {
+                    if inode(&self.data_dir) != store_file {
+                        self.save_cursor(conn, &mut s, true);
+                        farewell(&client, &mut events, &node).await;
+                        return Ended::Store("the store's database was replaced".into());
+                    }
                     if let Ok(id) = store::last_id(conn) {
                         s.store_last = s.store_last.max(id);
                     }
@@ -619,8 +716,9 @@ impl Publisher {
         }
     }
 
-    /// What a STATE message of the primary host says (`None`: not one).
-    fn host_state(&self, p: &rumqttc::Publish) -> Option<bool> {
+    /// What a STATE message of the primary host says: online or not, and
+    /// its timestamp (`None`: not one).
+    fn host_state(&self, p: &rumqttc::Publish) -> Option<(bool, Option<u64>)> {
         let host = self.cfg.primary_host_id.as_ref()?;
         (p.topic == sparkplug::state_topic(host))
             .then(|| sparkplug::state_online(&p.payload))
@@ -647,13 +745,16 @@ impl Publisher {
             )
             .map_err(|e| format!("the store: {e}"))?;
             if page.is_empty() {
-                // Pruned or a fresh database: nothing more below store_last.
+                // Pruned: nothing more below store_last.
                 s.store_last = s.sent;
                 break;
             }
             let now = now_ms();
             for e in &page {
-                let out = node.entry(e, e.id < live_from, now);
+                let out = node.entry(e, e.id < live_from, now, PAYLOAD_BYTES);
+                if out.record_omitted {
+                    tracing::warn!(id = e.id, bytes = e.body.len(), "mqtt: an entry too large to publish whole; its values go without its line (Entry/record null)");
+                }
                 s.send(client, out)?;
                 s.sent = e.id;
             }
@@ -693,6 +794,27 @@ impl Publisher {
             f.backlog = backlog;
         });
     }
+}
+
+/// Whether a STATE stamped `at` is older than the last online one.
+fn stale(at: Option<u64>, online_ms: Option<u64>) -> bool {
+    matches!((at, online_ms), (Some(a), Some(o)) if a < o)
+}
+
+/// The entries not acknowledged and the cursor.
+fn backlog(conn: &rusqlite::Connection) -> Result<(i64, i64), store::StoreError> {
+    let last = store::last_id(conn)?;
+    let cursor = store::fleet_value(conn, fleet_key::CURSOR)?.unwrap_or(0);
+    Ok(((last - cursor).max(0), cursor))
+}
+
+/// A clean end of a session: NDEATH (a clean DISCONNECT sends no will),
+/// then DISCONNECT, and wait for it to be written.
+async fn farewell(client: &AsyncClient, events: &mut Events, node: &EdgeNode) {
+    let d = node.death(now_ms());
+    let _ = client.try_publish(d.topic, QoS::AtLeastOnce, false, d.payload);
+    let _ = client.try_disconnect();
+    events.until_disconnected().await;
 }
 
 /// Set a fleet `key`, trying again for up to 2 s while the store writer

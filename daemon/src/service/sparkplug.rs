@@ -228,6 +228,8 @@ pub struct Outgoing {
     pub payload: Vec<u8>,
     /// The store entry it carries, if any (births carry none).
     pub entry_id: Option<i64>,
+    /// The entry's stored line was left out, the payload being too large.
+    pub record_omitted: bool,
 }
 
 /// A command a host sent the node (NCMD).
@@ -307,6 +309,7 @@ impl EdgeNode {
             topic: self.node_topic("NDEATH"),
             payload: payload.encode_to_vec(),
             entry_id: None,
+            record_omitted: false,
         }
     }
 
@@ -336,6 +339,7 @@ impl EdgeNode {
             topic: self.node_topic("NBIRTH"),
             payload: node.encode_to_vec(),
             entry_id: None,
+            record_omitted: false,
         }];
         for (name, kind) in self.devices.clone() {
             let mut metrics = vec![
@@ -368,6 +372,7 @@ impl EdgeNode {
                 topic: self.device_topic("DBIRTH", &name),
                 payload: p.encode_to_vec(),
                 entry_id: None,
+                record_omitted: false,
             });
         }
         out
@@ -375,8 +380,16 @@ impl EdgeNode {
 
     /// The DDATA (a configured station's entry) or NDATA (the service's own,
     /// or a station no longer configured) carrying `entry`; `historical`
-    /// when it was stored before this session's birth.
-    pub fn entry(&mut self, entry: &Entry, historical: bool, now_ms: u64) -> Outgoing {
+    /// when it was stored before this session's birth. A payload beyond
+    /// `max_bytes` goes without the stored line (`Entry/record` null, and
+    /// [`Outgoing::record_omitted`]): the measured metrics still go.
+    pub fn entry(
+        &mut self,
+        entry: &Entry,
+        historical: bool,
+        now_ms: u64,
+        max_bytes: usize,
+    ) -> Outgoing {
         let at_ms = unix_ms(entry.unix_s);
         let device = self
             .devices
@@ -411,16 +424,30 @@ impl EdgeNode {
             }
         }
         let seq = self.next_seq();
-        let p = Payload {
+        let mut p = Payload {
             timestamp: Some(now_ms),
             seq: Some(seq),
             metrics,
             ..Default::default()
         };
+        let mut payload = p.encode_to_vec();
+        let record_omitted = payload.len() > max_bytes;
+        if record_omitted {
+            if let Some(m) = p
+                .metrics
+                .iter_mut()
+                .find(|m| m.name.as_deref() == Some("Entry/record"))
+            {
+                m.value = None;
+                m.is_null = Some(true);
+            }
+            payload = p.encode_to_vec();
+        }
         Outgoing {
             topic,
-            payload: p.encode_to_vec(),
+            payload,
             entry_id: Some(entry.id),
+            record_omitted,
         }
     }
 
@@ -448,17 +475,16 @@ pub fn state_topic(host_id: &str) -> String {
     format!("{NAMESPACE}/STATE/{host_id}")
 }
 
-/// Whether a STATE payload says the host is online: Sparkplug 3.0's JSON
-/// `{"online": true, "timestamp": …}` or 2.x's `ONLINE` / `OFFLINE`;
-/// `None` for anything else.
-pub fn state_online(payload: &[u8]) -> Option<bool> {
-    match payload {
-        b"ONLINE" => return Some(true),
-        b"OFFLINE" => return Some(false),
-        _ => {}
-    }
+/// What a Sparkplug 3.0 STATE payload (`{"online": true, "timestamp":
+/// …}`) says: online or not, and its timestamp (ms) if it has one; `None`
+/// for anything else (2.x's `ONLINE`/`OFFLINE` on `STATE/{id}` is not
+/// read).
+pub fn state_online(payload: &[u8]) -> Option<(bool, Option<u64>)> {
     let v: serde_json::Value = serde_json::from_slice(payload).ok()?;
-    v.get("online")?.as_bool()
+    Some((
+        v.get("online")?.as_bool()?,
+        v.get("timestamp").and_then(serde_json::Value::as_u64),
+    ))
 }
 
 /// Unix seconds as Sparkplug's milliseconds (0 for a time before 1970).
@@ -619,7 +645,7 @@ mod tests {
         };
         let mut last = 2;
         for _ in 0..300 {
-            let s = Payload::decode(&n.entry(&e, false, 0).payload[..])
+            let s = Payload::decode(&n.entry(&e, false, 0, usize::MAX).payload[..])
                 .unwrap()
                 .seq
                 .unwrap();
@@ -642,7 +668,7 @@ mod tests {
             kind: "interval".into(),
             body: body.into(),
         };
-        let o = n.entry(&e, true, 5);
+        let o = n.entry(&e, true, 5, usize::MAX);
         assert_eq!(o.topic, "spBv1.0/g/DDATA/rig/helical-1");
         assert_eq!(o.entry_id, Some(42));
         let p = Payload::decode(&o.payload[..]).unwrap();
@@ -694,7 +720,7 @@ mod tests {
             kind: "fault".into(),
             body: "{}".into(),
         };
-        let o = n.entry(&e, false, 0);
+        let o = n.entry(&e, false, 0, usize::MAX);
         assert_eq!(o.topic, "spBv1.0/g/NDATA/rig");
         let p = Payload::decode(&o.payload[..]).unwrap();
         assert_eq!(
@@ -713,9 +739,30 @@ mod tests {
         assert_eq!(EdgeNode::command(b"\xff\xff garbage"), None);
         assert_eq!(
             state_online(br#"{"online":true,"timestamp":1}"#),
-            Some(true)
+            Some((true, Some(1)))
         );
-        assert_eq!(state_online(b"OFFLINE"), Some(false));
+        assert_eq!(state_online(br#"{"online":false}"#), Some((false, None)));
+        assert_eq!(state_online(b"OFFLINE"), None);
         assert_eq!(state_online(b"{"), None);
+        // Too large with its line: the line is left out, the values stay.
+        let big = Entry {
+            id: 8,
+            unix_s: 1.0,
+            station: "marsh-1".into(),
+            kind: "cycle".into(),
+            body: format!(r#"{{"viscosity_pa_s":0.02,"pad":"{}"}}"#, "x".repeat(5000)),
+        };
+        let o = n.entry(&big, false, 0, 2000);
+        assert!(
+            o.record_omitted && o.payload.len() <= 2000,
+            "{}",
+            o.payload.len()
+        );
+        let p = Payload::decode(&o.payload[..]).unwrap();
+        assert_eq!(metric(&p, "Entry/record").is_null, Some(true));
+        assert_eq!(
+            metric(&p, "Measured/viscosity_pa_s").value,
+            Some(metric::Value::DoubleValue(0.02))
+        );
     }
 }
