@@ -131,6 +131,15 @@ impl Broker {
         }
     }
 
+    /// Send `sig` (`-STOP`, `-CONT`) to the broker.
+    fn signal(&self, sig: &str) {
+        if let Some(c) = &self.child {
+            let _ = Command::new("kill")
+                .args([sig, &c.id().to_string()])
+                .status();
+        }
+    }
+
     /// SIGKILL: every connection is cut, nothing is said.
     fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {
@@ -491,6 +500,51 @@ fn every_record_reaches_the_host_in_order_through_broker_outages_and_a_sigkill()
         "fleet: outage 1 drained; {} messages at the host",
         host.messages().len()
     ));
+    let seen = host.messages().len();
+    wait("live data after outage 1", Duration::from_secs(120), || {
+        host.messages()[seen..]
+            .iter()
+            .any(|m| m.kind() == "DDATA" && !m.historical())
+    });
+
+    // A hung broker (SIGSTOP): entries go into its socket and are never
+    // acknowledged; then it is killed. They must go out again: a cursor
+    // moved on sending, not on the PUBACK, would lose them.
+    let hung = mqtt_status(addr);
+    broker.signal("-STOP");
+    wait(
+        "entries in flight to a hung broker",
+        Duration::from_secs(120),
+        || {
+            let s = mqtt_status(addr);
+            s["published_total"].as_u64() >= hung["published_total"].as_u64().map(|p| p + 5)
+        },
+    );
+    let in_flight = mqtt_status(addr);
+    assert_eq!(
+        in_flight["acknowledged_total"], hung["acknowledged_total"],
+        "a stopped broker acknowledged: {in_flight}"
+    );
+    broker.kill();
+    broker.spawn();
+    wait(
+        "the backlog after the hung broker",
+        Duration::from_secs(120),
+        || {
+            let s = mqtt_status(addr);
+            s["state"] == "connected" && s["backlog"] == 0
+        },
+    );
+    let seen = host.messages().len();
+    wait(
+        "live data after the hung broker",
+        Duration::from_secs(120),
+        || {
+            host.messages()[seen..]
+                .iter()
+                .any(|m| m.kind() == "DDATA" && !m.historical())
+        },
+    );
 
     // Outage 2: the broker down, and rheod SIGKILLed while it is.
     broker.kill();
@@ -572,6 +626,7 @@ fn every_record_reaches_the_host_in_order_through_broker_outages_and_a_sigkill()
     let mut seq = None;
     let mut live_started = false;
     let mut first_of_session = Vec::new();
+    let mut live_in: Vec<bool> = Vec::new();
     let mut bd_seqs = Vec::new();
     for m in &msgs {
         if m.kind() == "NDEATH" {
@@ -587,6 +642,7 @@ fn every_record_reaches_the_host_in_order_through_broker_outages_and_a_sigkill()
             sessions += 1;
             live_started = false;
             first_of_session.push(None);
+            live_in.push(false);
             bd_seqs.push(m.metric("bdSeq").and_then(|b| b.value.clone()));
         } else {
             let prev = seq.expect("a message before any NBIRTH");
@@ -604,10 +660,17 @@ fn every_record_reaches_the_host_in_order_through_broker_outages_and_a_sigkill()
                 );
             } else {
                 live_started = true;
+                if let Some(l) = live_in.last_mut() {
+                    *l = true;
+                }
             }
         }
     }
-    assert!(sessions >= 3, "{sessions} sessions for two outages");
+    assert!(sessions >= 4, "{sessions} sessions for three outages");
+    assert!(
+        live_in.iter().all(|l| *l),
+        "a session without live entries (historical set on all?): {live_in:?}"
+    );
     // After each outage the session starts with the backlog.
     for (i, f) in first_of_session.iter().enumerate().skip(1) {
         assert_eq!(
@@ -746,7 +809,7 @@ fn check_config_names_every_mqtt_problem() {
     let dir = tmp("check");
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../deploy/rheod-sim.toml");
     let text = std::fs::read_to_string(path).unwrap()
-        + "\n[mqtt]\nurl = \"mqtt://broker:1883\"\ngroup_id = \"a/b\"\nedge_node_id = \"rig+1\"\n\
+        + "\n[mqtt]\nurl = \"http://broker:1883\"\ngroup_id = \"a/b\"\nedge_node_id = \"rig+1\"\n\
            password_file = \"/nonexistent/pass\"\nca_file = \"ca.pem\"\nkeep_alive_s = 1\n";
     let cfg = dir.join("bad.toml");
     std::fs::write(&cfg, text).unwrap();
@@ -759,17 +822,18 @@ fn check_config_names_every_mqtt_problem() {
         String::from_utf8_lossy(&out.stderr).to_string() + &String::from_utf8_lossy(&out.stdout);
     assert!(!out.status.success(), "{err}");
     for key in [
+        "mqtt.url",
         "mqtt.group_id",
         "mqtt.edge_node_id",
         "mqtt.password_file",
-        "mqtt.ca_file",
         "mqtt.keep_alive_s",
     ] {
         assert!(err.contains(key), "{key} not named:\n{err}");
     }
-    // A bad URL is named too.
+    // TLS files on a plain URL, a certificate without its key.
     let text = std::fs::read_to_string(path).unwrap()
-        + "\n[mqtt]\nurl = \"http://broker\"\ngroup_id = \"g\"\nedge_node_id = \"e\"\n";
+        + "\n[mqtt]\nurl = \"mqtt://broker\"\ngroup_id = \"g\"\nedge_node_id = \"e\"\n\
+           ca_file = \"ca.pem\"\nclient_cert_file = \"rig.pem\"\n";
     std::fs::write(&cfg, text).unwrap();
     let out = Command::new(bin("rheod"))
         .arg("check-config")
@@ -777,7 +841,13 @@ fn check_config_names_every_mqtt_problem() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success() && err.contains("mqtt.url"), "{err}");
+    for key in [
+        "mqtt.ca_file",
+        "mqtt.client_cert_file",
+        "mqtt.client_key_file",
+    ] {
+        assert!(err.contains(key), "{key} not named:\n{err}");
+    }
     // And the missing password file is the environment's problem.
     let text = std::fs::read_to_string(path).unwrap()
         + "\n[mqtt]\nurl = \"mqtt://broker\"\ngroup_id = \"g\"\nedge_node_id = \"e\"\n\
@@ -995,7 +1065,7 @@ fn tls_with_a_private_ca_and_a_client_certificate() {
 
 /// Publish one message (QoS 1) to the broker on `port` and wait for its
 /// PUBACK.
-fn publish_once(port: u16, topic: &str, payload: Vec<u8>) {
+fn publish_once(port: u16, topic: &str, retain: bool, payload: Vec<u8>) {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -1004,7 +1074,7 @@ fn publish_once(port: u16, topic: &str, payload: Vec<u8>) {
         let (client, mut events) =
             AsyncClient::new(MqttOptions::new("fleet-test-command", "127.0.0.1", port), 8);
         client
-            .try_publish(topic, QoS::AtLeastOnce, false, payload)
+            .try_publish(topic, QoS::AtLeastOnce, retain, payload)
             .unwrap();
         let t0 = Instant::now();
         loop {
@@ -1033,13 +1103,13 @@ fn a_rebirth_command_births_the_node_again_in_the_same_session() {
     let broker = Broker::start(&dir, None);
     let host = Host::start(broker.port);
     let cfg = config(&dir, broker.port, "");
-    let (_rheod, _addr) = demo(&cfg, &dir.join("data"));
+    let (mut rheod, _addr) = demo(&cfg, &dir.join("data"));
     let count = |kind: &str| host.messages().iter().filter(|m| m.kind() == kind).count();
     wait("the first data", Duration::from_secs(120), || {
         count("DDATA") >= 3
     });
     let ncmd = "spBv1.0/fleet-test/NCMD/rig-1";
-    publish_once(broker.port, ncmd, b"\xff\xfe not protobuf".to_vec());
+    publish_once(broker.port, ncmd, false, b"\xff\xfe not protobuf".to_vec());
     let rebirth = Payload {
         metrics: vec![Metric {
             name: Some("Node Control/Rebirth".into()),
@@ -1049,7 +1119,7 @@ fn a_rebirth_command_births_the_node_again_in_the_same_session() {
         }],
         ..Default::default()
     };
-    publish_once(broker.port, ncmd, rebirth.encode_to_vec());
+    publish_once(broker.port, ncmd, false, rebirth.encode_to_vec());
     wait("the second NBIRTH", Duration::from_secs(30), || {
         count("NBIRTH") >= 2
     });
@@ -1091,4 +1161,100 @@ fn a_rebirth_command_births_the_node_again_in_the_same_session() {
             "seq after the rebirth"
         );
     }
+
+    // rheod SIGKILLed with the broker up: the broker sends its will, the
+    // NDEATH with the session's bdSeq.
+    rheod.signal("-KILL");
+    let _ = rheod.child.wait();
+    wait("the last will", Duration::from_secs(30), || {
+        count("NDEATH") >= 1
+    });
+    let msgs = host.messages();
+    let death = msgs.iter().find(|m| m.kind() == "NDEATH").unwrap();
+    assert_eq!(
+        death.metric("bdSeq").and_then(|b| b.value.clone()),
+        bd(births[1]),
+        "the will's bdSeq"
+    );
+}
+
+/// With `primary_host_id`, the host's STATE rules: a stale offline (older
+/// than the host's online) changes nothing; a real one has rheod say
+/// NDEATH, hold the records in the store and wait; the host online again,
+/// a new session births and sends what waited first, historical.
+#[test]
+fn the_primary_host_going_offline_holds_the_records_until_it_is_back() {
+    if !tools("the host test") {
+        return;
+    }
+    let dir = tmp("host");
+    let broker = Broker::start(&dir, None);
+    let host = Host::start(broker.port);
+    let cfg = config(
+        &dir,
+        broker.port,
+        &format!("primary_host_id = \"{HOST_ID}\""),
+    );
+    let (rheod, addr) = demo(&cfg, &dir.join("data"));
+    let count = |kind: &str| host.messages().iter().filter(|m| m.kind() == kind).count();
+    wait("the first data", Duration::from_secs(120), || {
+        count("DDATA") >= 3
+    });
+    let topic = format!("spBv1.0/STATE/{HOST_ID}");
+    let stamped =
+        |online: bool, ms: u128| format!("{{\"online\":{online},\"timestamp\":{ms}}}").into_bytes();
+    // A stale offline: an old will, older than the host's online.
+    publish_once(broker.port, &topic, false, stamped(false, 1));
+    let before = count("DDATA");
+    wait(
+        "data after the stale offline",
+        Duration::from_secs(60),
+        || count("DDATA") >= before + 3,
+    );
+    assert_eq!(count("NDEATH"), 0, "a stale offline ended the session");
+    assert_eq!(count("NBIRTH"), 1);
+
+    // The host goes offline (its retained STATE says so).
+    let ms = |d: u128| {
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .as_millis()
+            + d
+    };
+    publish_once(broker.port, &topic, true, stamped(false, ms(1000)));
+    wait("the NDEATH", Duration::from_secs(30), || {
+        count("NDEATH") >= 1
+    });
+    wait("waiting for the host", Duration::from_secs(30), || {
+        mqtt_status(addr)["state"] == "waiting_for_host"
+    });
+    let held = measurements(&rheod);
+    wait(
+        "measurements while the host is away",
+        Duration::from_secs(120),
+        || measurements(&rheod) >= held + 2,
+    );
+    let s = mqtt_status(addr);
+    assert!(s["backlog"].as_i64().unwrap_or(0) > 0, "nothing held: {s}");
+    let at = host.messages().len();
+    assert!(
+        host.messages()[at - 1].kind() == "NDEATH",
+        "something went out while the host was away"
+    );
+    // Online again.
+    publish_once(broker.port, &topic, true, stamped(true, ms(2000)));
+    wait("the new session", Duration::from_secs(30), || {
+        count("NBIRTH") >= 2
+    });
+    wait("the held records", Duration::from_secs(60), || {
+        mqtt_status(addr)["backlog"] == 0
+    });
+    let msgs = host.messages();
+    let first = msgs[at..]
+        .iter()
+        .find(|m| m.entry_id().is_some())
+        .expect("entries after the host came back");
+    assert!(first.historical(), "what waited is not marked historical");
+    drop(rheod);
 }
