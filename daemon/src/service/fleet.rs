@@ -15,15 +15,20 @@
 //! TLS handshake or a backlog of a day delays the fleet, never a frame, a
 //! valve command or a commit. It learns of new entries from the writer's
 //! `/events` broadcast (a wake-up only; it reads what to send from the
-//! store) and, as a fallback, once a second.
+//! store) and, as a fallback, once a second. rumqttc's event loop runs on
+//! a task of its own (its `poll` is not cancel-safe, so it is never raced in
+//! a `select!`) and hands its events over a channel.
 //!
 //! **Sessions.** Each connection is one Sparkplug session: a new `bdSeq`
 //! (kept in the store), NDEATH as the last will, NBIRTH and a DBIRTH per
 //! station once the broker accepts the connection, and, with
 //! `primary_host_id`, only once that host's STATE says online. A lost
-//! connection, a refused one (its reason on `/status` and in the log) or a
-//! host going offline ends the session; the next starts after
-//! `reconnect_s`. A host's `Node Control/Rebirth` command births again.
+//! connection, a refused one (its reason on `/status` and in the log), a
+//! host going offline (a STATE older than its last online is stale and
+//! ignored) or the store's database replaced ends the session; the next
+//! starts after `reconnect_s`. A host's `Node Control/Rebirth` births again.
+//! Everything goes at QoS 1, where Sparkplug 3.0 has births and data at 0:
+//! without acknowledgements there is no store-and-forward.
 //!
 //! What it must not do: write entries, or hold up the store writer (its
 //! writes are its own `fleet` rows, one per acknowledged batch).
