@@ -588,6 +588,11 @@ impl Publisher {
                         return Ended::Stopped;
                     }
                     _ = tick.tick() => {
+                        if inode(&self.data_dir) != store_file {
+                            let _ = client.try_disconnect();
+                            events.until_disconnected().await;
+                            return Ended::Store("the store's database was replaced".into());
+                        }
                         // The records wait in the store meanwhile: show them.
                         if let Ok((backlog, _)) = backlog(conn) {
                             self.status(|f| f.backlog = backlog);
@@ -610,7 +615,10 @@ impl Publisher {
             Ok(id) => id + 1,
             Err(e) => return Ended::Store(format!("the store: {e}")),
         };
-        let mut s = SessionState::default();
+        let mut s = SessionState {
+            store_file,
+            ..SessionState::default()
+        };
         s.cursor = match store::fleet_value(conn, fleet_key::CURSOR) {
             Ok(c) => c.unwrap_or(0),
             Err(e) => return Ended::Store(format!("the store: {e}")),
@@ -631,8 +639,11 @@ impl Publisher {
         let mut stopping: Option<Instant> = None;
         let mut tick = tokio::time::interval(Duration::from_secs(1));
         loop {
-            if let Err(why) = self.fill(conn, &client, &mut node, &mut s, live_from) {
-                return Ended::Store(why);
+            if let Err(ended) = self.fill(conn, &client, &mut node, &mut s, live_from) {
+                if matches!(ended, Ended::Lost(_)) {
+                    self.save_cursor(conn, &mut s, true);
+                }
+                return ended;
             }
             self.save_cursor(conn, &mut s, false);
             if let Some(t) = stopping {
@@ -709,7 +720,8 @@ impl Publisher {
                 },
                 _ = tick.tick() => {
                     if inode(&self.data_dir) != store_file {
-                        self.save_cursor(conn, &mut s, true);
+                        // No cursor into the old file: it is kept aside,
+                        // never written again.
                         farewell(&client, &mut events, &node).await;
                         return Ended::Store("the store's database was replaced".into());
                     }
@@ -738,7 +750,7 @@ impl Publisher {
         node: &mut EdgeNode,
         s: &mut SessionState,
         live_from: i64,
-    ) -> Result<(), String> {
+    ) -> Result<(), Ended> {
         while s.unacked.len() < WINDOW && s.sent < s.store_last {
             let page = store::page(
                 conn,
@@ -748,7 +760,7 @@ impl Publisher {
                     ..Default::default()
                 },
             )
-            .map_err(|e| format!("the store: {e}"))?;
+            .map_err(|e| Ended::Store(format!("the store: {e}")))?;
             if page.is_empty() {
                 // Pruned: nothing more below store_last.
                 s.store_last = s.sent;
@@ -760,7 +772,7 @@ impl Publisher {
                 if out.record_omitted {
                     tracing::warn!(id = e.id, bytes = e.body.len(), "mqtt: an entry too large to publish whole; its values go without its line (Entry/record null)");
                 }
-                s.send(client, out)?;
+                s.send(client, out).map_err(Ended::Lost)?;
                 s.sent = e.id;
             }
         }
@@ -771,7 +783,9 @@ impl Publisher {
     /// show it.
     fn save_cursor(&self, conn: &rusqlite::Connection, s: &mut SessionState, force: bool) {
         let cursor = s.unacked.first().map_or(s.sent, |first| first - 1);
-        if cursor > s.cursor && (force || s.saved_at.elapsed() >= CURSOR_EVERY) {
+        // A database moved aside (damaged) is never written again.
+        let moved = || inode(&self.data_dir) != s.store_file;
+        if cursor > s.cursor && (force || s.saved_at.elapsed() >= CURSOR_EVERY) && !moved() {
             let written = if force {
                 set_waiting(conn, fleet_key::CURSOR, cursor)
             } else {
@@ -842,6 +856,8 @@ fn set_waiting(
 
 /// A session's bookkeeping of what was sent and acknowledged.
 struct SessionState {
+    /// The inode of the database file this session reads.
+    store_file: Option<u64>,
     /// Every entry up to this id is acknowledged (and written).
     cursor: i64,
     /// The last entry id handed to the client.
@@ -865,6 +881,7 @@ struct SessionState {
 impl Default for SessionState {
     fn default() -> Self {
         SessionState {
+            store_file: None,
             cursor: 0,
             sent: 0,
             store_last: 0,

@@ -129,13 +129,13 @@ pub async fn run_service_with_store<T: Transport, W: Write + Send + 'static>(
                 .ok_or_else(|| "mqtt.url: missing".to_string())?;
             let f = fleet::Fleet::spawn(
                 m.clone(),
-                url,
+                url.clone(),
                 credentials,
                 devices,
                 data_dir.clone(),
                 shared.clone(),
             )?;
-            tracing::info!(broker = ?m.url, group = %m.group_id, edge = %m.edge_node_id, "mqtt: publishing the store as Sparkplug B");
+            tracing::info!(broker = %url, group = %m.group_id, edge = %m.edge_node_id, "mqtt: publishing the store as Sparkplug B");
             Some(f)
         }
         None => None,
