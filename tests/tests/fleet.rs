@@ -216,24 +216,30 @@ impl Drop for Host {
     }
 }
 
-fn state(online: bool) -> Vec<u8> {
-    let ms = std::time::SystemTime::now()
+/// A STATE payload stamped `ms`.
+fn state(online: bool, ms: u128) -> Vec<u8> {
+    format!("{{\"online\":{online},\"timestamp\":{ms}}}").into_bytes()
+}
+
+fn now_ms() -> u128 {
+    std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
-        .as_millis();
-    format!("{{\"online\":{online},\"timestamp\":{ms}}}").into_bytes()
+        .as_millis()
 }
 
 async fn host_loop(port: u16, got: Received, stop: Arc<AtomicBool>) {
     let state_topic = format!("spBv1.0/STATE/{HOST_ID}");
     while !stop.load(Ordering::SeqCst) {
+        // Sparkplug: the will and the online STATE carry one timestamp.
+        let stamp = now_ms();
         let mut o = MqttOptions::new("fleet-test-host", "127.0.0.1", port);
         o.set_keep_alive(Duration::from_secs(5))
             .set_clean_session(true)
             .set_max_packet_size(1 << 20, 1 << 20)
             .set_last_will(LastWill::new(
                 &state_topic,
-                state(false),
+                state(false, stamp),
                 QoS::AtLeastOnce,
                 true,
             ));
@@ -249,7 +255,12 @@ async fn host_loop(port: u16, got: Received, stop: Arc<AtomicBool>) {
                 Ok(Ok(Event::Incoming(Packet::SubAck(_)))) => {
                     // Subscribed first: nothing the edge sends once it sees
                     // us online can be missed.
-                    let _ = client.try_publish(&state_topic, QoS::AtLeastOnce, true, state(true));
+                    let _ = client.try_publish(
+                        &state_topic,
+                        QoS::AtLeastOnce,
+                        true,
+                        state(true, stamp),
+                    );
                 }
                 Ok(Ok(Event::Incoming(Packet::Publish(p)))) => {
                     // The edge's messages only: not STATE, not commands.
@@ -510,8 +521,10 @@ fn every_record_reaches_the_host_in_order_through_broker_outages_and_a_sigkill()
     // A hung broker (SIGSTOP): entries go into its socket and are never
     // acknowledged; then it is killed. They must go out again: a cursor
     // moved on sending, not on the PUBACK, would lose them.
-    let hung = mqtt_status(addr);
     broker.signal("-STOP");
+    // PUBACKs already on their way land first; then nothing moves.
+    std::thread::sleep(Duration::from_millis(300));
+    let hung = mqtt_status(addr);
     wait(
         "entries in flight to a hung broker",
         Duration::from_secs(120),
